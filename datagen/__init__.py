@@ -1,0 +1,1 @@
+"""Synthetic data sets on disk in the BOP format (writer, reader, generation, inspection)."""

@@ -1,0 +1,67 @@
+"""The ``rede`` console command: one entry point, one subcommand per stage.
+
+Each subcommand lives in the module that owns its stage and exposes two functions:
+``add_arguments(parser)`` (cheap: argparse only, no heavy imports) and ``run(args) -> int``.
+They are registered in :data:`COMMANDS` and imported only when needed, so ``rede --help``
+stays fast and a missing optional dependency only breaks the subcommand that needs it.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "assets": ("sim.assets_cli", "object assets: download YCB models, build grasp sets"),
+    "datagen": ("datagen.cli", "generate a synthetic BOP data set of cluttered RGB-D scenes"),
+    "inspect": ("datagen.inspect", "write a contact-sheet PNG per scene of a BOP split"),
+    "train": ("rede.train", "train the REDE estimator on a BOP split"),
+    "eval": ("rede.evaluate", "evaluate a checkpoint on a BOP split (tables and plots)"),
+}
+
+
+class CLIError(Exception):
+    """A user-facing error: printed as one line, exit code 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rede", description="REDE-Sim: synthetic RGB-D data, REDE 6D pose estimation, "
+                                 "and pick-from-clutter evaluation.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module_name, help_text) in COMMANDS.items():
+        try:
+            module = importlib.import_module(module_name)
+        except ImportError:
+            continue  # stage not installed / not built yet
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print("rede: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # user-facing errors carry their own message
+        from sim.objects import ObjectSetError
+        from sim.config import ConfigError
+        if isinstance(e, (CLIError, ObjectSetError, ConfigError, FileNotFoundError,
+                          PermissionError, NotADirectoryError, FileExistsError)) or \
+                type(e).__name__.endswith("Error") and getattr(e, "user_facing", False):
+            print(f"rede {args.command}: error: {e}", file=sys.stderr)
+            return 2
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

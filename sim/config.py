@@ -1,0 +1,140 @@
+"""Stage configuration: one dataclass per stage, loadable from YAML, overridable from the CLI.
+
+Every stage (scene, render, datagen, train, ...) declares a ``@dataclass`` with defaults.
+``add_config_arguments`` turns its fields into ``--field-name`` options (default ``None``, so
+that only what the user typed overrides the YAML file), and ``build_config`` merges, in
+increasing priority: the dataclass defaults, a YAML file (optionally one section of it), and
+the command-line values.
+
+Field types supported on the command line: ``int``, ``float``, ``str``, ``bool`` (``--flag`` /
+``--no-flag``), ``Optional[...]`` of those, and tuples/lists of numbers (``--range 6 10``).
+Nested dataclasses are filled from nested YAML mappings only.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import typing
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A configuration value or file is invalid; the message names it."""
+
+
+def _resolve_types(cls) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _strip_optional(tp):
+    origin = typing.get_origin(tp)
+    if origin is typing.Union or str(origin) == "types.UnionType":
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1:
+            return args[0]
+    return tp
+
+
+def add_config_arguments(parser: argparse.ArgumentParser, cls, skip: tuple[str, ...] = ()) -> None:
+    """Add one ``--field-name`` option per field of dataclass ``cls`` (nested dataclasses skipped)."""
+    hints = _resolve_types(cls)
+    for f in dataclasses.fields(cls):
+        if f.name in skip or not f.init:
+            continue
+        tp = _strip_optional(hints[f.name])
+        if dataclasses.is_dataclass(tp):
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        help_text = f.metadata.get("help", "")
+        default = f.default if f.default is not dataclasses.MISSING else (
+            f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+        help_text = f"{help_text} (default: {default})".strip()
+        origin = typing.get_origin(tp)
+        if tp is bool:
+            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction,
+                                default=None, help=help_text)
+        elif origin in (tuple, list):
+            args = [a for a in typing.get_args(tp) if a is not Ellipsis]
+            elem = args[0] if args else float
+            nargs = "+" if origin is list or Ellipsis in typing.get_args(tp) else len(args)
+            parser.add_argument(flag, dest=f.name, type=elem, nargs=nargs, default=None,
+                                metavar=f.name.upper(), help=help_text)
+        elif tp in (int, float, str):
+            parser.add_argument(flag, dest=f.name, type=tp, default=None, help=help_text,
+                                choices=f.metadata.get("choices"))
+        elif tp is Path:
+            parser.add_argument(flag, dest=f.name, type=Path, default=None, help=help_text)
+        else:  # pragma: no cover - developer error
+            raise TypeError(f"unsupported config field type {tp!r} for {cls.__name__}.{f.name}")
+
+
+def load_yaml(path: str | Path, section: str | None = None) -> dict:
+    """Read a YAML mapping (or one top-level ``section`` of it); clear error naming the file."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {path}") from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"config file {path} is not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path} must hold a mapping, got {type(data).__name__}")
+    if section is not None:
+        data = data.get(section, {}) or {}
+        if not isinstance(data, dict):
+            raise ConfigError(f"section '{section}' of {path} must be a mapping")
+    return data
+
+
+def from_dict(cls: type[T], data: dict, where: str = "config") -> T:
+    """Build dataclass ``cls`` from a mapping, rejecting unknown keys and converting sequences."""
+    hints = _resolve_types(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)} for {cls.__name__}; "
+                          f"known: {sorted(names)}")
+    kwargs = {}
+    for key, value in data.items():
+        tp = _strip_optional(hints[key])
+        if dataclasses.is_dataclass(tp) and isinstance(value, dict):
+            value = from_dict(tp, value, f"{where}.{key}")
+        elif typing.get_origin(tp) is tuple and isinstance(value, (list, tuple)):
+            value = tuple(value)
+        elif tp is Path and value is not None:
+            value = Path(value)
+        kwargs[key] = value
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{where}: {e}") from None
+
+
+def build_config(cls: type[T], args: argparse.Namespace | None = None,
+                 yaml_path: str | Path | None = None, section: str | None = None) -> T:
+    """Defaults < YAML file (``section`` of it) < command-line values that are not ``None``."""
+    data: dict = load_yaml(yaml_path, section) if yaml_path else {}
+    if args is not None:
+        names = {f.name for f in dataclasses.fields(cls)}
+        for key, value in vars(args).items():
+            if key in names and value is not None:
+                data[key] = value
+    return from_dict(cls, data, str(yaml_path) if yaml_path else cls.__name__)
+
+
+def to_dict(cfg) -> dict:
+    """A YAML/JSON-friendly dict of a config dataclass (paths as strings, tuples as lists)."""
+    def conv(v):
+        if isinstance(v, Path):
+            return str(v)
+        if isinstance(v, tuple):
+            return [conv(x) for x in v]
+        if isinstance(v, dict):
+            return {k: conv(x) for k, x in v.items()}
+        return v
+    return {k: conv(v) for k, v in dataclasses.asdict(cfg).items()}
