@@ -11,6 +11,8 @@ import argparse
 import importlib
 import sys
 
+from sim.errors import UserError
+
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "assets": ("sim.assets_cli", "object assets: download YCB models, build grasp sets"),
@@ -19,10 +21,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("rede.train", "train the REDE estimator on a BOP split"),
     "eval": ("rede.evaluate", "evaluate a checkpoint on a BOP split (tables and plots)"),
 }
-
-
-class CLIError(Exception):
-    """A user-facing error: printed as one line, exit code 2."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -52,15 +50,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("rede: interrupted", file=sys.stderr)
         return 130
-    except Exception as e:  # user-facing errors carry their own message
-        from sim.objects import ObjectSetError
-        from sim.config import ConfigError
-        if isinstance(e, (CLIError, ObjectSetError, ConfigError, FileNotFoundError,
-                          PermissionError, NotADirectoryError, FileExistsError)) or \
-                type(e).__name__.endswith("Error") and getattr(e, "user_facing", False):
-            print(f"rede {args.command}: error: {e}", file=sys.stderr)
-            return 2
-        raise
+    except (UserError, OSError) as e:
+        print(f"rede {args.command}: error: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -20,10 +20,12 @@ from typing import Any, TypeVar
 
 import yaml
 
+from sim.errors import UserError
+
 T = TypeVar("T")
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError):
     """A configuration value or file is invalid; the message names it."""
 
 

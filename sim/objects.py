@@ -19,8 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.errors import UserError
 
-class ObjectSetError(ValueError):
+
+class ObjectSetError(UserError):
     """An object folder or mesh is unusable; the message names the file."""
 
 
