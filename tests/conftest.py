@@ -1,0 +1,34 @@
+import os
+from pathlib import Path
+
+import pytest
+
+# pyrender must render headless through EGL; set before anything imports it.
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _ycb_dir() -> Path | None:
+    env = os.environ.get("REDE_YCB_DIR")
+    for cand in ([Path(env)] if env else []) + [REPO.parent / "shared" / "ycb"]:
+        if (cand / "objects.json").is_file():
+            return cand
+    return None
+
+
+@pytest.fixture(scope="session")
+def ycb_dir() -> Path:
+    """The YCB-Video models folder (REDE_YCB_DIR, else ../shared/ycb beside the repo)."""
+    d = _ycb_dir()
+    if d is None:
+        pytest.skip("no YCB models folder: set REDE_YCB_DIR or place them at ../shared/ycb")
+    return d
+
+
+@pytest.fixture(scope="session")
+def cache_dir(tmp_path_factory) -> Path:
+    """One cache folder (procedural meshes, VHACD results) shared by the whole test session."""
+    d = tmp_path_factory.mktemp("rede_cache")
+    os.environ["REDE_CACHE_DIR"] = str(d)
+    return d
