@@ -1,0 +1,158 @@
+"""Run ``rede datagen``: prepare the data set folder, then make the missing scenes on a backend.
+
+Backends run the same unit of work, :func:`datagen.generate.generate_scene_folder`:
+- ``local``: in this process for one worker, else a process pool started with ``spawn`` (so that
+  pyrender / EGL are imported inside each worker, never inherited through ``fork``);
+- ``ray``: one Ray task per scene, on the cluster ``ray.init()`` finds (or a local one).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+import uuid
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+
+from tqdm import tqdm
+
+from datagen import bop
+from datagen.generate import DatagenConfig, generate_scene_folder
+from datagen.models import write_models
+from sim.config import to_dict
+from sim.errors import UserError
+from sim.objects import load_objects, select_objects
+
+# Fields that may differ between a run and its --resume without changing the data.
+_RUN_ONLY = {"workers", "backend", "resume", "overwrite", "scenes", "first_scene"}
+
+
+class DatagenError(UserError):
+    pass
+
+
+def _check_writable(root: Path) -> None:
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        probe = root / f".write-test-{uuid.uuid4().hex[:8]}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise DatagenError(f"output folder {root} is not writable: {e.strerror or e}") from None
+
+
+def prepare_output(cfg: DatagenConfig, objects) -> list[int]:
+    """Write camera.json, the models and the run's config; return the scene ids still to make."""
+    if cfg.out is None:
+        raise DatagenError("--out is required")
+    root = Path(cfg.out)
+    _check_writable(root)
+    split_dir = root / cfg.split
+    record_path = root / f"datagen_{cfg.split}.json"
+    record = {k: v for k, v in to_dict(cfg).items() if k not in _RUN_ONLY and k != "out"}
+    wanted = list(range(cfg.first_scene, cfg.first_scene + cfg.scenes))
+    existing = bop.list_scenes(root, cfg.split) if split_dir.is_dir() else []
+    if existing and not (cfg.resume or cfg.overwrite):
+        raise DatagenError(f"{split_dir} already holds {len(existing)} scenes; "
+                           f"use --resume to complete it or --overwrite to replace it")
+    if cfg.resume and record_path.is_file():
+        old = bop.load_json(record_path, int_keys=False)
+        diff = sorted(k for k in set(old) | set(record) if old.get(k) != record.get(k))
+        if diff:
+            raise DatagenError(f"--resume with settings that differ from the run that made "
+                               f"{split_dir}: {', '.join(diff)} (see {record_path})")
+    if cfg.overwrite and split_dir.is_dir():
+        import shutil
+        shutil.rmtree(split_dir)
+        existing = []
+    split_dir.mkdir(parents=True, exist_ok=True)
+    bop.remove_partial_scenes(root, cfg.split)
+    intr = cfg.intrinsics()
+    bop.save_json(root / "camera.json", bop.camera_json(intr.K, intr.width, intr.height))
+    if not (root / "models" / "models_info.json").is_file() or cfg.overwrite or not cfg.resume:
+        write_models(root, objects, cfg.model_frame)
+    bop.save_json(record_path, record)
+    done = set(existing) if cfg.resume else set()
+    return [i for i in wanted if i not in done]
+
+
+def resolve_objects(cfg: DatagenConfig):
+    objects = load_objects(cfg.objects, units=cfg.units)
+    if cfg.select:
+        objects = select_objects(objects, cfg.select)
+    return objects
+
+
+def _work(objects, cfg, scene_id):  # top-level so that process pools can pickle it
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    return generate_scene_folder(objects, cfg, scene_id)
+
+
+def run_datagen(cfg: DatagenConfig, progress: bool = True) -> dict:
+    """Generate the missing scenes of ``cfg``; returns a summary with frames/s."""
+    from sim.system_check import check_egl
+
+    check_egl()
+    objects = resolve_objects(cfg)
+    todo = prepare_output(cfg, objects)
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(todo) * cfg.views, unit="frame", disable=not progress,
+               desc=f"datagen {cfg.split}", dynamic_ncols=True)
+    results = []
+
+    def done(res):
+        results.append(res)
+        bar.update(res["frames"])
+        bar.set_postfix(fps=f"{bar.n / max(time.perf_counter() - t0, 1e-9):.2f}")
+
+    try:
+        if not todo:
+            pass
+        elif cfg.backend == "ray":
+            _run_ray(objects, cfg, todo, done)
+        elif cfg.workers == 1:
+            for i in todo:
+                done(_work(objects, cfg, i))
+        else:
+            with ProcessPoolExecutor(max_workers=min(cfg.workers, len(todo)),
+                                     mp_context=get_context("spawn")) as pool:
+                futures = [pool.submit(_work, objects, cfg, i) for i in todo]
+                for fut in as_completed(futures):
+                    done(fut.result())
+    finally:
+        bar.close()
+    wall = time.perf_counter() - t0
+    frames = sum(r["frames"] for r in results)
+    summary = {"out": str(cfg.out), "split": cfg.split, "scenes_made": len(results),
+               "scenes_skipped": cfg.scenes - len(todo), "frames": frames, "seconds": wall,
+               "frames_per_s": frames / wall if wall > 0 else 0.0,
+               "physics_s": sum(r["physics_s"] for r in results),
+               "render_s": sum(r["render_s"] for r in results)}
+    return summary
+
+
+def _run_ray(objects, cfg, todo, done) -> None:
+    try:
+        import ray
+    except ImportError:
+        raise DatagenError("--backend ray needs Ray: pip install 'rede-sim[ray]'") from None
+    if not ray.is_initialized():
+        ray.init(num_cpus=cfg.workers, include_dashboard=False, log_to_driver=False)
+    task = ray.remote(num_cpus=1)(_work)
+    objects_ref, cfg_ref = ray.put(objects), ray.put(cfg)
+    pending = [task.remote(objects_ref, cfg_ref, i) for i in todo]
+    while pending:
+        ready, pending = ray.wait(pending, num_returns=1)
+        for r in ready:
+            done(ray.get(r))
+
+
+def format_summary(s: dict) -> str:
+    return (f"wrote {s['scenes_made']} scenes ({s['frames']} frames) to {s['out']}/{s['split']} "
+            f"in {s['seconds']:.1f} s: {s['frames_per_s']:.2f} frames/s"
+            + (f"; kept {s['scenes_skipped']} complete scenes" if s["scenes_skipped"] else ""))
+
+
+def summary_json(s: dict) -> str:
+    return json.dumps(s, indent=1)
