@@ -1,0 +1,365 @@
+"""A thin PyBullet wrapper: one :class:`Bullet` owns one physics client, no global state.
+
+In the spirit of panda-gym's ``PyBullet`` class: every call goes through this object's own
+client (DIRECT by default, GUI optional), :meth:`Bullet.reset` brings the world back to a
+deterministic empty state, and bodies are added from :class:`~sim.objects.ObjectSpec` or URDF.
+
+Frames. PyBullet reports a body's pose as the pose of its *inertial* frame (centre of mass,
+principal axes). A mesh body made by :meth:`Bullet.add_mesh_body` is placed so that its
+inertial frame sits at the mesh's centre of mass along its principal axes of inertia, so the
+dynamics are right; the body keeps the rigid offset ``T_body_mesh`` and
+:meth:`Bullet.get_mesh_pose` returns the exact ``T_world_mesh`` (mesh frame after ``scale`` ->
+world), the pose the renderer and the BOP writer need.
+
+Collision meshes. PyBullet turns an STL (or a one-part OBJ) into a single convex hull, which
+would fill a bowl or a mug. A convex decomposition stored as one STL (YCB's
+``textured_vhacd.stl``) is therefore split into its convex parts and handed to PyBullet as a
+multi-part OBJ (one ``o`` per hull: a compound of convex hulls), written once per client into
+a temporary folder that :meth:`Bullet.close` removes.
+"""
+from __future__ import annotations
+
+import functools
+import tempfile
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pybullet
+from pybullet_utils.bullet_client import BulletClient
+from scipy.spatial.transform import Rotation
+
+from sim.objects import ObjectSpec, ObjectSetError
+
+
+@dataclass(frozen=True)
+class PhysicsConfig:
+    """Simulation and contact settings shared by every body a :class:`Bullet` creates."""
+    time_step: float = field(default=1.0 / 240.0, metadata={"help": "physics step, seconds"})
+    solver_iterations: int = field(default=50, metadata={"help": "constraint solver iterations per step"})
+    gravity: float = field(default=-9.81, metadata={"help": "gravity along world z, m/s^2"})
+    lateral_friction: float = field(default=0.8, metadata={"help": "Coulomb friction coefficient"})
+    rolling_friction: float = field(default=0.002, metadata={"help": "rolling friction (m), stops cans rolling forever"})
+    spinning_friction: float = field(default=0.002, metadata={"help": "torsional friction about the contact normal (m)"})
+    restitution: float = field(default=0.0, metadata={"help": "bounciness in [0, 1]"})
+    linear_damping: float = field(default=0.04, metadata={"help": "linear velocity damping"})
+    angular_damping: float = field(default=0.04, metadata={"help": "angular velocity damping"})
+
+
+# ---------------------------------------------------------------- pose helpers (pure)
+
+def pose_to_matrix(pos, quat_xyzw) -> np.ndarray:
+    """Position (3,) and quaternion (4,) x-y-z-w -> (4, 4) float64 rigid transform."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(np.asarray(quat_xyzw, float)).as_matrix()
+    T[:3, 3] = pos
+    return T
+
+
+def matrix_to_pose(T: np.ndarray) -> tuple[list[float], list[float]]:
+    """(4, 4) rigid transform -> (position [3], quaternion x-y-z-w [4]) as PyBullet takes them."""
+    T = np.asarray(T, float)
+    return T[:3, 3].tolist(), Rotation.from_matrix(T[:3, :3]).as_quat().tolist()
+
+
+def invert_rigid(T: np.ndarray) -> np.ndarray:
+    """Inverse of a (4, 4) rigid transform (rotation transposed, no general matrix inverse)."""
+    T = np.asarray(T, float)
+    Ti = np.eye(4)
+    Ti[:3, :3] = T[:3, :3].T
+    Ti[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return Ti
+
+
+# ---------------------------------------------------------------- collision mesh (pure, cached)
+
+@dataclass(frozen=True)
+class HullSet:
+    """A convex decomposition in mesh units, with the mass properties of the union of hulls."""
+    hulls: tuple[np.ndarray, ...]     # each (V_i, 3) vertices of one convex part, mesh units
+    com: np.ndarray                   # (3,) centre of mass, mesh units (uniform density)
+    axes: np.ndarray                  # (3, 3) principal axes of inertia as columns, det +1
+    inertia: np.ndarray               # (3,) principal moments per unit mass, mesh units^2
+    radius: float                     # max distance of a hull vertex from com, mesh units
+
+    @property
+    def vertices(self) -> np.ndarray:
+        """(V, 3) all hull vertices, mesh units."""
+        return np.concatenate(self.hulls)
+
+    def to_obj(self) -> str:
+        """The hulls as OBJ text, one ``o`` object (faces of its convex hull) per part."""
+        import trimesh
+        lines, base = [], 1
+        for i, v in enumerate(self.hulls):
+            hull = trimesh.convex.convex_hull(v)
+            lines.append(f"o hull_{i}")
+            lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in hull.vertices]
+            lines += [f"f {a + base} {b + base} {c + base}" for a, b, c in hull.faces]
+            base += len(hull.vertices)
+        return "\n".join(lines) + "\n"
+
+
+@functools.lru_cache(maxsize=256)
+def load_hulls(collision_path: str | Path) -> HullSet:
+    """Convex parts of a collision mesh file (STL/OBJ/PLY), split into connected components.
+
+    Degenerate fragments (flat or fewer than 4 points) are dropped; mass properties are those
+    of the union of the parts' convex hulls at uniform density (overlaps counted twice, which
+    VHACD keeps small).
+    """
+    import trimesh
+    path = Path(collision_path)
+    try:
+        mesh = trimesh.load(path, force="mesh")
+    except Exception as e:  # trimesh raises many types for unreadable files
+        raise ObjectSetError(f"cannot read collision mesh {path}: {e}") from None
+    hulls = []
+    for part in mesh.split(only_watertight=False):
+        if len(part.vertices) < 4:
+            continue
+        try:
+            hull = part.convex_hull
+        except Exception:   # qhull fails on coplanar fragments
+            continue
+        if hull.volume > 1e-12 * max(mesh.scale, 1e-9) ** 3:
+            hulls.append(hull)
+    if not hulls:
+        raise ObjectSetError(f"collision mesh {path} has no convex part with a volume")
+    union = trimesh.util.concatenate(hulls)
+    com = np.asarray(union.center_mass, float)
+    inertia_tensor = np.asarray(union.moment_inertia, float) / union.volume   # per unit mass
+    moments, axes = np.linalg.eigh(inertia_tensor)
+    if np.linalg.det(axes) < 0:
+        axes[:, 2] *= -1
+    verts = np.concatenate([h.vertices for h in hulls])
+    return HullSet(hulls=tuple(np.asarray(h.vertices, float) for h in hulls), com=com,
+                   axes=axes, inertia=np.clip(moments, 1e-12, None),
+                   radius=float(np.linalg.norm(verts - com, axis=1).max()))
+
+
+# ---------------------------------------------------------------- URDF visuals (pure)
+
+@dataclass(frozen=True)
+class UrdfVisual:
+    """One ``<visual>`` mesh of a URDF's root link."""
+    mesh_path: Path
+    scale: tuple[float, float, float]
+    T_link_visual: np.ndarray                      # (4, 4) visual origin in the link frame
+    rgba: tuple[float, float, float, float] | None
+
+
+def _origin(elem) -> np.ndarray:
+    T = np.eye(4)
+    o = elem.find("origin") if elem is not None else None
+    if o is not None:
+        T[:3, 3] = [float(x) for x in o.get("xyz", "0 0 0").split()]
+        T[:3, :3] = Rotation.from_euler("xyz", [float(x) for x in o.get("rpy", "0 0 0").split()]).as_matrix()
+    return T
+
+
+def urdf_visuals(urdf_path: str | Path, global_scale: float = 1.0) -> list[UrdfVisual]:
+    """The mesh visuals of the first link of a URDF (non-mesh visuals are skipped).
+
+    Mesh file names are resolved against the URDF's folder; ``global_scale`` is the
+    ``globalScaling`` the URDF is loaded with (it scales the origins and the meshes).
+    """
+    urdf_path = Path(urdf_path)
+    try:
+        root = ET.parse(urdf_path).getroot()
+    except (OSError, ET.ParseError) as e:
+        raise ObjectSetError(f"cannot read URDF {urdf_path}: {e}") from None
+    link = root.find("link")
+    materials = {m.get("name"): m for m in root.findall("material")}
+    out = []
+    for vis in ([] if link is None else link.findall("visual")):
+        mesh = vis.find("geometry/mesh")
+        if mesh is None:
+            continue
+        scale = tuple(float(s) * global_scale for s in mesh.get("scale", "1 1 1").split())
+        T = _origin(vis)
+        T[:3, 3] *= global_scale
+        rgba = None
+        mat = vis.find("material")
+        if mat is not None:
+            color = mat.find("color")
+            if color is None and mat.get("name") in materials:
+                color = materials[mat.get("name")].find("color")
+            if color is not None:
+                rgba = tuple(float(c) for c in color.get("rgba").split())
+        out.append(UrdfVisual(urdf_path.parent / mesh.get("filename"), scale, T, rgba))
+    return out
+
+
+# ---------------------------------------------------------------- the client wrapper
+
+class Bullet:
+    """One PyBullet physics client and the bodies in it.
+
+    >>> with Bullet() as sim:
+    ...     body = sim.add_mesh_body(spec, T_world_mesh)
+    ...     sim.step(240)
+    ...     T = sim.get_mesh_pose(body)
+    """
+
+    def __init__(self, physics: PhysicsConfig | None = None, gui: bool = False):
+        self.physics = physics or PhysicsConfig()
+        self.gui = gui
+        self.client = BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
+        self._tmp = tempfile.TemporaryDirectory(prefix="rede_bullet_")
+        self._hull_files: dict[Path, Path] = {}
+        self._T_body_mesh: dict[int, np.ndarray] = {}
+        self.time = 0.0
+        self.reset()
+
+    # ---- life cycle
+    def reset(self) -> None:
+        """Remove every body and restore gravity, time step and solver settings."""
+        c, ph = self.client, self.physics
+        c.resetSimulation()
+        c.setGravity(0.0, 0.0, ph.gravity)
+        c.setPhysicsEngineParameter(fixedTimeStep=ph.time_step, numSolverIterations=ph.solver_iterations,
+                                    numSubSteps=0, deterministicOverlappingPairs=1)
+        if self.gui:
+            c.configureDebugVisualizer(pybullet.COV_ENABLE_GUI, 0)
+        self._T_body_mesh.clear()
+        self.time = 0.0
+
+    def close(self) -> None:
+        """Disconnect the client and delete the temporary hull files (idempotent)."""
+        if self.client is not None:
+            try:
+                self.client.disconnect()
+            except pybullet.error:
+                pass
+            self.client = None
+        self._tmp.cleanup()
+
+    def __enter__(self) -> "Bullet":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ---- bodies
+    def _apply_contact(self, body_id: int) -> None:
+        ph = self.physics
+        self.client.changeDynamics(body_id, -1, lateralFriction=ph.lateral_friction,
+                                   rollingFriction=ph.rolling_friction,
+                                   spinningFriction=ph.spinning_friction,
+                                   restitution=ph.restitution, linearDamping=ph.linear_damping,
+                                   angularDamping=ph.angular_damping)
+
+    def load_urdf(self, path: str | Path, pose: np.ndarray | None = None, scale: float = 1.0,
+                  fixed: bool = False, contact: bool = True) -> int:
+        """Load a URDF with its root link frame at ``pose`` (4, 4) (identity if None).
+
+        ``contact`` applies this client's friction/restitution settings to the root link.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise ObjectSetError(f"URDF not found: {path}")
+        pos, quat = matrix_to_pose(np.eye(4) if pose is None else pose)
+        body = self.client.loadURDF(str(path), pos, quat, useFixedBase=fixed, globalScaling=scale)
+        if contact:
+            self._apply_contact(body)
+        return body
+
+    def _hull_file(self, collision_path: Path) -> Path:
+        """A multi-part OBJ PyBullet turns into a compound of the convex parts."""
+        key = Path(collision_path).resolve()
+        if key not in self._hull_files:
+            out = Path(self._tmp.name) / f"hulls_{len(self._hull_files)}.obj"
+            out.write_text(load_hulls(key).to_obj())
+            self._hull_files[key] = out
+        return self._hull_files[key]
+
+    def mesh_body_frame(self, spec: ObjectSpec) -> np.ndarray:
+        """(4, 4) T_mesh_body: the inertial frame (centre of mass, principal axes) in the
+        mesh frame, metres."""
+        h = load_hulls(Path(spec.collision_path))
+        T = np.eye(4)
+        T[:3, :3] = h.axes
+        T[:3, 3] = h.com * spec.scale
+        return T
+
+    def add_mesh_body(self, spec: ObjectSpec, T_world_mesh: np.ndarray, fixed: bool = False,
+                      visual: bool | None = None) -> int:
+        """Create a rigid body from ``spec`` with its mesh frame at ``T_world_mesh`` (4, 4).
+
+        Collision: the convex parts of ``spec.collision_path`` scaled by ``spec.scale``; mass
+        ``spec.mass`` (0 when ``fixed``) with the inertia of the parts at uniform density.
+        ``visual`` (default: only with a GUI) also attaches ``spec.mesh_path`` for display.
+        """
+        c, s = self.client, float(spec.scale)
+        h = load_hulls(Path(spec.collision_path))
+        T_body_mesh = invert_rigid(self.mesh_body_frame(spec))
+        frame_pos, frame_quat = matrix_to_pose(T_body_mesh)
+        col = c.createCollisionShape(pybullet.GEOM_MESH, fileName=str(self._hull_file(spec.collision_path)),
+                                     meshScale=[s, s, s], collisionFramePosition=frame_pos,
+                                     collisionFrameOrientation=frame_quat)
+        if col < 0:
+            raise ObjectSetError(f"PyBullet cannot make a collision shape from {spec.collision_path}")
+        vis = -1
+        if visual if visual is not None else self.gui:
+            vis = c.createVisualShape(pybullet.GEOM_MESH, fileName=str(spec.mesh_path), meshScale=[s, s, s],
+                                      visualFramePosition=frame_pos, visualFrameOrientation=frame_quat)
+        pos, quat = matrix_to_pose(np.asarray(T_world_mesh, float) @ invert_rigid(T_body_mesh))
+        mass = 0.0 if fixed else float(spec.mass)
+        body = c.createMultiBody(baseMass=mass, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
+                                 basePosition=pos, baseOrientation=quat)
+        if not fixed:
+            c.changeDynamics(body, -1, localInertiaDiagonal=(mass * s * s * h.inertia).tolist())
+        self._apply_contact(body)
+        self._T_body_mesh[body] = T_body_mesh
+        return body
+
+    def remove_body(self, body_id: int) -> None:
+        self.client.removeBody(body_id)
+        self._T_body_mesh.pop(body_id, None)
+
+    # ---- state
+    def get_body_pose(self, body_id: int) -> np.ndarray:
+        """(4, 4) T_world_body of the body's inertial frame (what PyBullet reports)."""
+        pos, quat = self.client.getBasePositionAndOrientation(body_id)
+        return pose_to_matrix(pos, quat)
+
+    def get_link_pose(self, body_id: int) -> np.ndarray:
+        """(4, 4) pose of a URDF body's root link frame (inertial frame minus its URDF offset)."""
+        info = self.client.getDynamicsInfo(body_id, -1)
+        T_link_inertial = pose_to_matrix(info[3], info[4])
+        return self.get_body_pose(body_id) @ invert_rigid(T_link_inertial)
+
+    def get_mesh_pose(self, body_id: int) -> np.ndarray:
+        """(4, 4) T_world_mesh of a body made by :meth:`add_mesh_body` (mesh frame in metres)."""
+        try:
+            T_body_mesh = self._T_body_mesh[body_id]
+        except KeyError:
+            raise KeyError(f"body {body_id} was not created by add_mesh_body") from None
+        return self.get_body_pose(body_id) @ T_body_mesh
+
+    def set_mesh_pose(self, body_id: int, T_world_mesh: np.ndarray) -> None:
+        """Teleport a mesh body so that its mesh frame is at ``T_world_mesh``; zero velocity."""
+        pos, quat = matrix_to_pose(np.asarray(T_world_mesh, float) @ invert_rigid(self._T_body_mesh[body_id]))
+        self.client.resetBasePositionAndOrientation(body_id, pos, quat)
+        self.client.resetBaseVelocity(body_id, [0, 0, 0], [0, 0, 0])
+
+    def velocities(self, body_ids) -> tuple[np.ndarray, np.ndarray]:
+        """Linear (n, 3) m/s and angular (n, 3) rad/s velocities of the bodies' inertial frames."""
+        vel = [self.client.getBaseVelocity(b) for b in body_ids]
+        lin = np.array([v[0] for v in vel], float).reshape(-1, 3)
+        ang = np.array([v[1] for v in vel], float).reshape(-1, 3)
+        return lin, ang
+
+    def positions(self, body_ids) -> np.ndarray:
+        """(n, 3) world positions of the bodies' inertial frames (centres of mass)."""
+        return np.array([self.client.getBasePositionAndOrientation(b)[0] for b in body_ids],
+                        float).reshape(-1, 3)
+
+    def step(self, n: int = 1) -> None:
+        """Advance the simulation by ``n`` fixed time steps."""
+        step = self.client.stepSimulation
+        for _ in range(n):
+            step()
+        self.time += n * self.physics.time_step
