@@ -1,0 +1,86 @@
+"""Data generation speed: ``rede datagen`` end to end against a render-only loop over the same
+scenes, in one run.
+
+    python bench/bench_datagen.py --objects ../shared/ycb --scenes 16 --views 8 --workers 2
+
+End to end = physics settling + camera sampling + rendering (RGB-D, instance ids, amodal masks)
++ depth noise + writing PNG/JPG/JSON, measured as wall-clock frames/s of the whole command.
+Render-only = the renderer's work alone (set_scene + render per view) on the same scenes with
+the same number of processes, measured inside the workers (so it excludes start-up and physics).
+Targets (issue 2): >= 5 frames/s end to end with 2 workers on a 2-core CPU, and end to end
+>= 60 % of render-only.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+
+def _render_only(args):
+    objects, cfg, scene_ids = args
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    from datagen.generate import _renderer, plan_scene, scene_seeds
+
+    plans = [plan_scene(objects, cfg, i) for i in scene_ids]  # physics: not timed
+    renderer = _renderer(cfg.intrinsics(), cfg.render)
+    renderer.set_scene(plans[0][0], np.random.default_rng(0))
+    renderer.render(plans[0][1][0])  # warm-up (shader compilation, mesh upload)
+    t0 = time.perf_counter()
+    frames = 0
+    for (state, T_wc), i in zip(plans, scene_ids):
+        renderer.set_scene(state, np.random.default_rng(scene_seeds(cfg.seed, i)[2]))
+        for T in T_wc:
+            renderer.render(T)
+            frames += 1
+    return frames, time.perf_counter() - t0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--objects", default=os.environ.get("REDE_YCB_DIR", "../shared/ycb"))
+    p.add_argument("--scenes", type=int, default=16)
+    p.add_argument("--views", type=int, default=8)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--objects-per-scene", type=int, nargs=2, default=(6, 10))
+    p.add_argument("--out", type=Path, help="keep the data set here (default: a temp folder)")
+    a = p.parse_args(argv)
+
+    from datagen.generate import DatagenConfig
+    from datagen.runner import resolve_objects, run_datagen
+    from sim.scene import SceneConfig
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = a.out or Path(tmp) / "bench"
+        cfg = DatagenConfig(objects=str(a.objects), out=out, scenes=a.scenes, views=a.views,
+                            workers=a.workers, seed=123, overwrite=True,
+                            scene=SceneConfig(objects_per_scene=tuple(a.objects_per_scene)))
+        s = run_datagen(cfg, progress=True)
+        e2e = s["frames_per_s"]
+        objects = resolve_objects(cfg)
+        ids = list(range(a.scenes))
+        chunks = [ids[w::a.workers] for w in range(a.workers)]
+        with ProcessPoolExecutor(a.workers, mp_context=get_context("spawn")) as pool:
+            res = list(pool.map(_render_only, [(objects, cfg, c) for c in chunks if c]))
+        frames = sum(r[0] for r in res)
+        render_fps = frames / max(r[1] for r in res)
+    print(f"scenes {a.scenes} x {a.views} views, {a.objects_per_scene[0]}-{a.objects_per_scene[1]} "
+          f"objects, 640x480, {a.workers} workers")
+    print(f"end to end (rede datagen): {e2e:6.2f} frames/s  ({s['frames']} frames in {s['seconds']:.1f} s; "
+          f"physics {s['physics_s']:.1f} s, render {s['render_s']:.1f} s summed over workers)")
+    print(f"render only              : {render_fps:6.2f} frames/s")
+    print(f"ratio end-to-end / render-only: {e2e / render_fps:.2f}")
+    print(f"targets: >= 5 frames/s end to end [{'met' if e2e >= 5 else 'NOT met'}], "
+          f"ratio >= 0.60 [{'met' if e2e / render_fps >= 0.6 else 'NOT met'}]")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
