@@ -1,0 +1,199 @@
+"""Training augmentations of an RGB-D object crop (numpy / OpenCV, explicit RNG).
+
+Three stages, in the order :func:`rede.data.crop_and_sample` applies them:
+
+- :func:`augment_roi` on the native-resolution region around the object, before points are
+  sampled: pasted occluders (random textured polygons that hide part of the object: they
+  paint the RGB, remove their pixels from the mask and put their own depth, or none, there);
+- :func:`add_depth_noise`: Gaussian noise on the valid depths of the sampled pixels;
+- :func:`augment_photometric` on the resized colour crop: colour jitter (brightness,
+  contrast, saturation, hue) and Gaussian RGB noise.
+
+Every function takes an explicit ``np.random.Generator`` and returns new arrays.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from sim.config import ConfigError
+
+_GRAY = np.array([0.299, 0.587, 0.114], np.float32)
+
+
+@dataclass
+class AugmentConfig:
+    brightness: float = field(default=0.2, metadata={"help": "brightness factor in [1-b, 1+b]"})
+    contrast: float = field(default=0.2, metadata={"help": "contrast factor in [1-c, 1+c]"})
+    saturation: float = field(default=0.2, metadata={"help": "saturation factor in [1-s, 1+s]"})
+    hue: float = field(default=0.03, metadata={"help": "hue shift in [-h, h] of the colour circle"})
+    rgb_noise_std: float = field(default=3.0, metadata={"help": "RGB Gaussian noise, 0-255 levels"})
+    depth_noise_std: float = field(default=0.001, metadata={
+        "help": "depth Gaussian noise on valid pixels, metres"})
+    occluder_prob: float = field(default=0.3, metadata={"help": "probability of pasting occluders"})
+    max_occluders: int = field(default=2, metadata={"help": "largest number of occluders"})
+    occluder_size: tuple[float, float] = field(default=(0.15, 0.45), metadata={
+        "help": "occluder radius range, as a fraction of the crop's side"})
+    occluder_max_cover: float = field(default=0.5, metadata={
+        "help": "occluders together hide at most this fraction of the object's mask"})
+    occluder_depth_offset: tuple[float, float] = field(default=(0.01, 0.1), metadata={
+        "help": "how far in front of the object an occluder lies, metres"})
+    occluder_invalid_prob: float = field(default=0.25, metadata={
+        "help": "probability that an occluder has no depth (a sensor hole)"})
+
+    def __post_init__(self):
+        for name in ("brightness", "contrast", "saturation"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ConfigError(f"augment {name} must be in [0, 1), got {getattr(self, name)}")
+        if not 0.0 <= self.hue <= 0.5:
+            raise ConfigError(f"augment hue must be in [0, 0.5], got {self.hue}")
+        for name in ("occluder_prob", "occluder_max_cover", "occluder_invalid_prob"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ConfigError(f"augment {name} must be in [0, 1], got {getattr(self, name)}")
+        if self.rgb_noise_std < 0 or self.depth_noise_std < 0 or self.max_occluders < 0:
+            raise ConfigError("augment noise levels and max_occluders must be >= 0")
+        for name in ("occluder_size", "occluder_depth_offset"):
+            lo, hi = getattr(self, name)
+            if not 0.0 <= lo <= hi:
+                raise ConfigError(f"augment {name} must be an increasing pair, got {(lo, hi)}")
+
+
+# --------------------------------------------------------------------------- photometric
+def color_jitter(rgb: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
+    """(H, W, 3) uint8 RGB -> (H, W, 3) uint8, with random brightness, contrast, saturation, hue."""
+    img = rgb.astype(np.float32) * np.float32(rng.uniform(1 - cfg.brightness, 1 + cfg.brightness))
+    c = np.float32(rng.uniform(1 - cfg.contrast, 1 + cfg.contrast))
+    mean = np.float32((img @ _GRAY).mean())
+    img = (img - mean) * c + mean
+    s = np.float32(rng.uniform(1 - cfg.saturation, 1 + cfg.saturation))
+    gray = (img @ _GRAY)[..., None]
+    img = gray + (img - gray) * s
+    out = np.clip(img, 0, 255).round().astype(np.uint8)
+    if cfg.hue > 0:
+        shift = int(round(rng.uniform(-cfg.hue, cfg.hue) * 180))  # OpenCV hue: 0..179
+        if shift:
+            hsv = cv2.cvtColor(out, cv2.COLOR_RGB2HSV)
+            hsv[..., 0] = ((hsv[..., 0].astype(np.int16) + shift) % 180).astype(np.uint8)
+            out = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+    return out
+
+
+def add_rgb_noise(rgb: np.ndarray, rng: np.random.Generator, std: float) -> np.ndarray:
+    """(H, W, 3) uint8 + N(0, std^2) per channel, clipped -> (H, W, 3) uint8."""
+    if std <= 0:
+        return rgb.copy()
+    noise = rng.standard_normal(rgb.shape, np.float32) * np.float32(std)
+    return np.clip(rgb.astype(np.float32) + noise, 0, 255).round().astype(np.uint8)
+
+
+def augment_photometric(rgb: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
+    """Colour jitter then RGB noise: (H, W, 3) uint8 -> (H, W, 3) uint8."""
+    return add_rgb_noise(color_jitter(rgb, rng, cfg), rng, cfg.rgb_noise_std)
+
+
+# --------------------------------------------------------------------------- geometric
+def valid_depth(depth: np.ndarray) -> np.ndarray:
+    """(H, W) bool: finite and positive depth."""
+    d = np.asarray(depth)
+    return np.isfinite(d) & (d > 0)
+
+
+def add_depth_noise(depth: np.ndarray, rng: np.random.Generator, std: float) -> np.ndarray:
+    """(H, W) float32 metres + N(0, std^2) on valid pixels only (missing stays 0 / NaN)."""
+    out = np.array(depth, np.float32, copy=True)
+    if std <= 0:
+        return out
+    valid = valid_depth(out)
+    out[valid] += rng.standard_normal(int(valid.sum()), np.float32) * np.float32(std)
+    out[valid & (out <= 0)] = 0.0
+    return out
+
+
+def random_texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """(h, w, 3) uint8: a noisy solid colour, two-colour stripes, or smooth colour noise."""
+    kind = int(rng.integers(3))
+    if kind == 0:
+        base = rng.uniform(0, 255, 3).astype(np.float32)
+        tex = base + rng.standard_normal((h, w, 3), np.float32) * np.float32(rng.uniform(0, 20))
+    elif kind == 1:
+        c0, c1 = rng.uniform(0, 255, (2, 3)).astype(np.float32)
+        theta, period = rng.uniform(0, np.pi), rng.uniform(3, 12)
+        v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+        band = ((u * np.cos(theta) + v * np.sin(theta)) // period % 2).astype(np.float32)[..., None]
+        tex = c0 * (1 - band) + c1 * band
+    else:
+        g = int(rng.integers(2, 7))
+        low = rng.uniform(0, 255, (g, g, 3)).astype(np.float32)
+        tex = cv2.resize(low, (w, h), interpolation=cv2.INTER_LINEAR)
+    return np.clip(tex, 0, 255).astype(np.uint8)
+
+
+def paste_occluders(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray,
+                    rng: np.random.Generator, cfg: AugmentConfig
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Paste 1..``max_occluders`` random textured polygons over the object.
+
+    rgb (H, W, 3) uint8, depth (H, W) float32 metres, mask (H, W) bool -> new arrays of the
+    same shapes.  Each occluder overlaps the mask (its centre is a mask pixel); its pixels
+    leave the mask, and get either no depth (probability ``occluder_invalid_prob``) or a
+    slanted plane ``occluder_depth_offset`` in front of the nearest object point it covers
+    (and at least half that offset in front of every one).  An
+    occluder that would bring the hidden part of the mask over ``occluder_max_cover`` is
+    not pasted.
+    """
+    rgb, depth, mask0 = rgb.copy(), np.array(depth, np.float32, copy=True), np.asarray(mask, bool)
+    mask = mask0.copy()
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0 or cfg.max_occluders == 0:
+        return rgb, depth, mask
+    H, W = mask.shape
+    obj_z = depth[ys, xs]
+    obj_z = obj_z[valid_depth(obj_z)]
+    budget = int(cfg.occluder_max_cover * len(xs))
+    for _ in range(int(rng.integers(1, cfg.max_occluders + 1))):
+        i = int(rng.integers(len(xs)))
+        radius = rng.uniform(*cfg.occluder_size) * max(H, W)
+        nv = int(rng.integers(3, 9))
+        ang = np.sort(rng.uniform(0, 2 * np.pi, nv))
+        rad = radius * rng.uniform(0.4, 1.0, nv)
+        poly = np.stack([xs[i] + rad * np.cos(ang), ys[i] + rad * np.sin(ang)], 1)
+        occ8 = np.zeros((H, W), np.uint8)
+        cv2.fillPoly(occ8, [np.round(poly).astype(np.int32)], 1)
+        bx, by, bw, bh = cv2.boundingRect(occ8)
+        if bw == 0:
+            continue
+        box = (slice(by, by + bh), slice(bx, bx + bw))
+        o = occ8[box].view(bool)
+        hidden = int(np.count_nonzero(o & mask[box]))
+        if hidden > budget:
+            continue
+        budget -= hidden
+        rgb[box][o] = random_texture(rng, bh, bw)[o]
+        mask[box][o] = False
+        if len(obj_z) == 0 or rng.random() < cfg.occluder_invalid_prob:
+            depth[box][o] = 0.0
+            continue
+        # a slanted plane in front of every object point it covers (by at least offset / 2)
+        under = depth[box][o & mask0[box]]
+        under = under[valid_depth(under)]
+        offset = rng.uniform(*cfg.occluder_depth_offset)
+        z0 = (under.min() if len(under) else obj_z.min()) - offset
+        gu, gv = rng.uniform(-0.5, 0.5, 2) * offset / max(bw, bh)
+        v, u = np.nonzero(o)
+        z = z0 + gu * (u - bw / 2) + gv * (v - bh / 2)
+        depth[box][o] = np.where(z > 0.01, z, 0.0).astype(np.float32)
+    return rgb, depth, mask
+
+
+def augment_roi(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, rng: np.random.Generator,
+                cfg: AugmentConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Occluders with probability ``occluder_prob`` (shapes as in :func:`paste_occluders`).
+
+    Depth noise is not added here: :func:`rede.data.crop_and_sample` adds it to the sampled
+    points' depths only (:func:`add_depth_noise` per pixel would cost as much as the rest).
+    """
+    if cfg.max_occluders > 0 and cfg.occluder_prob > 0 and rng.random() < cfg.occluder_prob:
+        return paste_occluders(rgb, depth, mask, rng, cfg)
+    return rgb, depth, mask

@@ -1,0 +1,377 @@
+"""Training / evaluation samples for REDE from a BOP data set.
+
+One sample is one annotated object instance in one frame (with ``visib_fract`` at least
+``min_visib_fract``).  Preprocessing is :func:`crop_and_sample`, a pure function shared with
+inference (``rede.api``):
+
+1. a square box around the mask's bounding box (side ``max(w, h) * crop_scale + 2 *
+   crop_margin``, centred on it; parts outside the image are zero-padded, never shifted,
+   so the object stays centred and the scale stays faithful);
+2. optionally :func:`rede.augment.augment_roi` (occluders) on that native-resolution region;
+3. ``num_points`` pixels of the mask with valid depth (optionally with Gaussian depth noise),
+   back-projected to camera-frame points
+   (all of them once, then repeats, when there are fewer), and ``choose``: each point's
+   pixel index in the resized ``S x S`` crop, row-major, to gather colour features;
+4. the colour crop resized to ``S x S`` (optionally :func:`rede.augment.augment_photometric`),
+   normalised with the ImageNet mean and std, channels first.
+
+Frames come from a *frame source* (:class:`BOPFrameSource` here; anything with ``__len__``,
+``obj_id(i)`` and ``load(i) -> AnnotatedFrame`` will do), so that another layout can feed the
+same :class:`PoseDataset`.  Randomness is drawn per item from
+``SeedSequence([seed, epoch, index, ...])``: no RNG state is shared between data-loader
+workers, and a data set gives the same samples for the same ``(seed, epoch)``.  Call
+:meth:`PoseDataset.set_epoch` before each epoch (workers must not be persistent, or the
+new epoch does not reach them).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from datagen import bop
+from rede.augment import (AugmentConfig, add_depth_noise, augment_photometric, augment_roi,
+                          valid_depth)
+from rede.keypoints import ObjectTable, load_object_table
+from rede.masks import MaskNoiseConfig, degrade_mask
+from sim.config import ConfigError
+from sim.errors import UserError
+
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
+MASK_SOURCES = ("gt", "noisy")
+#: Absolute floor on the valid points of a sample, whatever ``min_valid_points`` says.
+MIN_POINTS = 3
+#: Draws per item (new mask noise / augmentation) before another item replaces it.
+ATTEMPTS_PER_ITEM = 2
+#: Replacement items tried before giving up on an index.
+MAX_HOPS = 20
+
+
+class DataError(UserError):
+    """The data set has no usable sample (the message names the folder)."""
+
+
+@dataclass
+class DataConfig:
+    num_points: int = field(default=500, metadata={"help": "points sampled per object"})
+    crop_size: int = field(default=128, metadata={"help": "side of the square colour crop (px)"})
+    crop_scale: float = field(default=1.1, metadata={
+        "help": "crop side = max(bbox w, h) * crop_scale + 2 * crop_margin"})
+    crop_margin: int = field(default=4, metadata={"help": "extra crop border (px)"})
+    min_visib_fract: float = field(default=0.1, metadata={
+        "help": "skip instances less visible than this"})
+    min_valid_points: int = field(default=30, metadata={
+        "help": "skip instances with fewer masked pixels of valid depth"})
+    mask_source: str = field(default="gt", metadata={
+        "help": "object mask: the ground-truth visible mask, or a degraded copy of it",
+        "choices": list(MASK_SOURCES)})
+    mask_noise: MaskNoiseConfig = field(default_factory=MaskNoiseConfig)
+    augment: bool = field(default=True, metadata={"help": "augment training samples"})
+    augmentation: AugmentConfig = field(default_factory=AugmentConfig)
+    n_model_points: int = field(default=500, metadata={
+        "help": "model surface points per object (loss / residuals)"})
+    n_fps_keypoints: int = field(default=8, metadata={
+        "help": "farthest-point keypoints per object (the box centre is added)"})
+    obj_ids: tuple[int, ...] | None = field(default=None, metadata={
+        "help": "use only these object ids (default: all models)"})
+
+    def __post_init__(self):
+        if self.mask_source not in MASK_SOURCES:
+            raise ConfigError(f"mask_source must be one of {MASK_SOURCES}, got {self.mask_source!r}")
+        for name in ("num_points", "n_model_points"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.crop_size < 8:
+            raise ConfigError(f"crop_size must be >= 8, got {self.crop_size}")
+        if self.crop_scale < 1.0 or self.crop_margin < 0:
+            raise ConfigError("crop_scale must be >= 1 and crop_margin >= 0")
+        if not 0.0 <= self.min_visib_fract <= 1.0:
+            raise ConfigError(f"min_visib_fract must be in [0, 1], got {self.min_visib_fract}")
+        if self.obj_ids is not None:
+            self.obj_ids = tuple(int(i) for i in self.obj_ids)
+
+
+# --------------------------------------------------------------------------- preprocessing
+def square_box(bbox_xywh, crop_scale: float = 1.1, crop_margin: int = 4) -> np.ndarray:
+    """BOP box [x, y, w, h] -> square crop box (4,) int64 ``[x0, y0, x1, y1]`` (x1, y1 exclusive).
+
+    Centred on the box, side ``round(max(w, h) * crop_scale) + 2 * crop_margin``; it may
+    extend past the image (see :func:`extract_roi`).
+    """
+    x, y, w, h = (float(v) for v in bbox_xywh)
+    side = max(1, int(round(max(w, h) * crop_scale)) + 2 * int(crop_margin))
+    x0 = int(np.floor(x + w / 2 - side / 2 + 0.5))
+    y0 = int(np.floor(y + h / 2 - side / 2 + 0.5))
+    return np.array([x0, y0, x0 + side, y0 + side], np.int64)
+
+
+def extract_roi(image: np.ndarray, box: np.ndarray, fill=0) -> np.ndarray:
+    """``image[y0:y1, x0:x1]`` of (H, W, ...) for a box that may leave the image -> (h, w, ...).
+
+    Outside pixels are ``fill``.  A view of ``image`` when the box lies inside it.
+    """
+    x0, y0, x1, y1 = (int(v) for v in box)
+    H, W = image.shape[:2]
+    if x0 >= 0 and y0 >= 0 and x1 <= W and y1 <= H:
+        return image[y0:y1, x0:x1]
+    out = np.full((y1 - y0, x1 - x0) + image.shape[2:], fill, image.dtype)
+    ix0, iy0, ix1, iy1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
+    if ix0 < ix1 and iy0 < iy1:
+        out[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0] = image[iy0:iy1, ix0:ix1]
+    return out
+
+
+def sample_indices(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
+    """(k,) indices into ``n`` items: distinct when ``n >= k``, else every item, then repeats."""
+    if n >= k:
+        return rng.choice(n, k, replace=False)
+    return np.concatenate([rng.permutation(n), rng.integers(0, n, k - n)])
+
+
+def backproject(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels (N,) ``u`` (column), ``v`` (row), depth ``z`` (N,) metres -> (N, 3) camera points.
+
+    Pixel centres sit at integer coordinates (OpenCV / BOP convention).
+    """
+    uv1 = np.stack([u, v, np.ones_like(u)], 1).astype(np.float64)
+    return (uv1 @ np.linalg.inv(np.asarray(K, np.float64)).T) * np.asarray(z, np.float64)[:, None]
+
+
+def normalize_rgb(rgb: np.ndarray) -> np.ndarray:
+    """(S, S, 3) uint8 -> (3, S, S) float32, ImageNet mean/std normalised."""
+    x = (rgb.astype(np.float32) * np.float32(1 / 255.0) - IMAGENET_MEAN) / IMAGENET_STD
+    return np.ascontiguousarray(x.transpose(2, 0, 1))
+
+
+def crop_and_sample(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: np.ndarray,
+                    cfg: DataConfig, rng: np.random.Generator | None = None,
+                    augment: AugmentConfig | None = None) -> dict | None:
+    """The network input for one object (see the module docstring), or None when unusable.
+
+    rgb (H, W, 3) uint8, depth (H, W) float metres (0 / NaN / inf = missing), mask (H, W)
+    bool, K (3, 3).  ``augment``: training augmentations, None at inference.
+    Returns {"rgb" (3, S, S) float32, "points" (N, 3) float32 metres, "choose" (N,) int64,
+    "box" (4,) int64 [x0, y0, x1, y1] in the image, "n_valid" int}; None when fewer than
+    ``max(3, cfg.min_valid_points)`` mask pixels have valid depth (empty mask, no depth...).
+    """
+    rng = np.random.default_rng(0) if rng is None else rng
+    mask = np.ascontiguousarray(mask, bool)
+    x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
+    if w == 0 or h == 0:
+        return None
+    box = square_box((x, y, w, h), cfg.crop_scale, cfg.crop_margin)
+    rgb_r, depth_r, mask_r = extract_roi(rgb, box), extract_roi(depth, box), extract_roi(mask, box)
+    if augment is not None:
+        rgb_r, depth_r, mask_r = augment_roi(rgb_r, depth_r, mask_r, rng, augment)
+    vs, us = np.nonzero(mask_r & valid_depth(depth_r))
+    n_valid = len(us)
+    if n_valid < max(MIN_POINTS, cfg.min_valid_points):
+        return None
+    sel = sample_indices(n_valid, cfg.num_points, rng)
+    us, vs = us[sel], vs[sel]
+    z = depth_r[vs, us]
+    if augment is not None and augment.depth_noise_std > 0:
+        z = add_depth_noise(z, rng, augment.depth_noise_std)
+        z = np.where(z > 0, z, depth_r[vs, us])    # never turn a valid depth invalid
+    points = backproject(us + box[0], vs + box[1], z, K).astype(np.float32)
+    side, S = int(box[2] - box[0]), int(cfg.crop_size)
+    scale = S / side
+    cu = np.minimum(((us + 0.5) * scale).astype(np.int64), S - 1)
+    cv = np.minimum(((vs + 0.5) * scale).astype(np.int64), S - 1)
+    interp = cv2.INTER_AREA if side > S else cv2.INTER_LINEAR
+    crop = cv2.resize(np.ascontiguousarray(rgb_r), (S, S), interpolation=interp)
+    if augment is not None:
+        crop = augment_photometric(crop, rng, augment)
+    return {"rgb": normalize_rgb(crop), "points": points, "choose": cv * S + cu,
+            "box": box, "n_valid": n_valid}
+
+
+def keypoint_targets(points: np.ndarray, R: np.ndarray, t: np.ndarray,
+                     keypoints: np.ndarray) -> np.ndarray:
+    """Per-point offsets to the posed keypoints: points (N, 3), R (3, 3), t (3,), keypoints
+    (K, 3) model frame -> (N, K, 3) float32, ``(R kp + t) - point``."""
+    kp_cam = np.asarray(keypoints, np.float64) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64)
+    return (kp_cam[None] - np.asarray(points, np.float64)[:, None]).astype(np.float32)
+
+
+# --------------------------------------------------------------------------- frame sources
+@dataclass
+class AnnotatedFrame:
+    """One annotated object in one frame, as a frame source delivers it."""
+    rgb: np.ndarray            # (H, W, 3) uint8
+    depth: np.ndarray          # (H, W) float32 metres, 0 = missing
+    mask: np.ndarray           # (H, W) bool, the visible mask
+    K: np.ndarray              # (3, 3)
+    T_cam_model: np.ndarray    # (4, 4) metres
+    obj_id: int
+    frame: tuple[int, int, int]  # (scene_id, im_id, gt_id)
+
+
+class FrameSource(Protocol):
+    def __len__(self) -> int: ...
+    def obj_id(self, i: int) -> int: ...
+    def load(self, i: int) -> AnnotatedFrame: ...
+
+
+class BOPFrameSource:
+    """The annotated instances of one split of a BOP data set, indexed from the JSON files.
+
+    Keeps instances with ``visib_fract >= min_visib_fract`` and, where scene_gt_info.json
+    gives pixel counts, at least ``min_pixels`` visible pixels and valid-depth pixels; images
+    are read only in :meth:`load`.  The index is held in flat numpy arrays (cheap to fork).
+    """
+
+    def __init__(self, root: Path, split: str, min_visib_fract: float = 0.1, min_pixels: int = 0,
+                 obj_ids=None):
+        self.root, self.split = Path(root), split
+        wanted = None if obj_ids is None else {int(i) for i in obj_ids}
+        refs, poses, Ks, scales = [], [], [], []
+        for scene_id in bop.list_scenes(self.root, split):
+            scene = bop.load_scene(self.root, split, scene_id)
+            has_info = (scene["dir"] / "scene_gt_info.json").is_file()
+            for im_id in sorted(scene["gt"]):
+                cam = scene["camera"].get(im_id)
+                if cam is None:
+                    raise bop.BOPFormatError(f"image {im_id} has no camera in "
+                                             f"{scene['dir'] / 'scene_camera.json'}")
+                for gt_id, a in enumerate(scene["gt"][im_id]):
+                    if wanted is not None and a.obj_id not in wanted:
+                        continue
+                    if a.visib_fract < min_visib_fract:
+                        continue
+                    if has_info and (a.bbox_visib[2] <= 0 or a.px_count_visib < min_pixels
+                                     or a.px_count_valid < min_pixels):
+                        continue
+                    refs.append((scene_id, im_id, gt_id, a.obj_id))
+                    poses.append(a.T_cam_model)
+                    Ks.append(cam["K"])
+                    scales.append(cam["depth_scale"])
+        if not refs:
+            raise DataError(f"no annotated object with visib_fract >= {min_visib_fract}"
+                            + ("" if wanted is None else f" among objects {sorted(wanted)}")
+                            + f" in {self.root / split}")
+        self.refs = np.asarray(refs, np.int64).reshape(-1, 4)   # scene_id, im_id, gt_id, obj_id
+        self.T_cam_model = np.asarray(poses, np.float64)
+        self.K = np.asarray(Ks, np.float64)
+        self.depth_scale = np.asarray(scales, np.float64)
+
+    def __len__(self) -> int:
+        return len(self.refs)
+
+    def obj_id(self, i: int) -> int:
+        return int(self.refs[i, 3])
+
+    def load(self, i: int) -> AnnotatedFrame:
+        scene_id, im_id, gt_id, obj_id = (int(v) for v in self.refs[i])
+        sdir = bop.scene_dir(self.root, self.split, scene_id)
+        return AnnotatedFrame(
+            rgb=bop.load_rgb(bop.image_path(sdir, "rgb", im_id)),
+            depth=bop.load_depth(bop.image_path(sdir, "depth", im_id), self.depth_scale[i]),
+            mask=bop.load_mask(bop.image_path(sdir, "mask_visib", im_id, gt_id)),
+            K=self.K[i], T_cam_model=self.T_cam_model[i], obj_id=obj_id,
+            frame=(scene_id, im_id, gt_id))
+
+
+# --------------------------------------------------------------------------- datasets
+class PoseDataset(Dataset):
+    """Fixed-size tensor samples for REDE from any frame source (see the module docstring).
+
+    Item keys: ``rgb`` (3, S, S) float32, ``points`` (N, 3) float32 camera metres, ``choose``
+    (N,) int64, ``R`` (3, 3), ``t`` (3,) float32 (camera from model), ``model_points``
+    (M, 3), ``keypoints`` (K, 3) float32 model frame, ``kp_targets`` (N, K, 3) float32,
+    ``obj_id``, ``obj_index`` int64, ``symmetric`` bool, ``diameter`` float32, ``frame`` (3,)
+    int64 (scene_id, im_id, gt_id), ``K`` (3, 3) float32, ``box`` (4,) int64, ``n_valid`` int64.
+
+    An item whose sample is unusable (too few valid points after masking / augmentation) is
+    redrawn, then replaced by a random other item (deterministically); :class:`DataError`
+    only when ``MAX_HOPS`` replacements in a row fail too.
+    """
+
+    def __init__(self, source: FrameSource, objects: ObjectTable, cfg: DataConfig | None = None,
+                 train: bool = False, seed: int = 0, name: str = "data set"):
+        self.source, self.objects = source, objects
+        self.cfg = cfg or DataConfig()
+        self.train, self.seed, self.epoch, self.name = bool(train), int(seed), 0, name
+        missing = sorted({source.obj_id(i) for i in range(len(source))} - set(objects))
+        if missing:
+            raise DataError(f"{name}: objects {missing} have no model")
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def _rng(self, *keys: int) -> np.random.Generator:
+        return np.random.default_rng(np.random.SeedSequence([self.seed, self.epoch, *keys]))
+
+    def __getitem__(self, index: int) -> dict:
+        index = int(index)
+        if not 0 <= index < len(self):
+            raise IndexError(index)
+        j = index
+        for hop in range(MAX_HOPS):
+            frame = self.source.load(j)
+            for attempt in range(ATTEMPTS_PER_ITEM):
+                item = self.make_item(frame, self._rng(index, hop, attempt))
+                if item is not None:
+                    return item
+            j = int(self._rng(index, hop, ATTEMPTS_PER_ITEM).integers(len(self)))
+        raise DataError(f"{self.name}: no usable sample after {MAX_HOPS} tries from index "
+                        f"{index} (too few masked pixels with valid depth)")
+
+    def make_item(self, frame: AnnotatedFrame, rng: np.random.Generator) -> dict | None:
+        """The tensor sample of one annotated frame, or None when it is unusable."""
+        cfg = self.cfg
+        mask = degrade_mask(frame.mask, rng, cfg.mask_noise) if cfg.mask_source == "noisy" \
+            else frame.mask
+        aug = cfg.augmentation if (self.train and cfg.augment) else None
+        s = crop_and_sample(frame.rgb, frame.depth, mask, frame.K, cfg, rng, aug)
+        if s is None:
+            return None
+        obj = self.objects[frame.obj_id]
+        R, t = frame.T_cam_model[:3, :3], frame.T_cam_model[:3, 3]
+        return {
+            "rgb": torch.from_numpy(s["rgb"]),
+            "points": torch.from_numpy(s["points"]),
+            "choose": torch.from_numpy(s["choose"]),
+            "R": torch.tensor(R, dtype=torch.float32),
+            "t": torch.tensor(t, dtype=torch.float32),
+            "model_points": torch.tensor(obj.model_points),
+            "keypoints": torch.tensor(obj.keypoints),
+            "kp_targets": torch.from_numpy(keypoint_targets(s["points"], R, t, obj.keypoints)),
+            "obj_id": torch.tensor(frame.obj_id, dtype=torch.int64),
+            "obj_index": torch.tensor(self.objects.index_of(frame.obj_id), dtype=torch.int64),
+            "symmetric": torch.tensor(obj.symmetric),
+            "diameter": torch.tensor(obj.diameter, dtype=torch.float32),
+            "frame": torch.tensor(frame.frame, dtype=torch.int64),
+            "K": torch.tensor(frame.K, dtype=torch.float32),
+            "box": torch.from_numpy(s["box"]),
+            "n_valid": torch.tensor(s["n_valid"], dtype=torch.int64),
+        }
+
+
+class BOPPoseDataset(PoseDataset):
+    """:class:`PoseDataset` over split ``split`` of the BOP data set at ``root``.
+
+    ``obj_index`` counts the objects of ``cfg.obj_ids`` (default: all of models_info.json)
+    in id order, so train and test sets of one data set agree on it.
+    """
+
+    def __init__(self, root: Path, split: str, cfg: DataConfig | None = None, train: bool = False,
+                 seed: int = 0):
+        cfg = cfg or DataConfig()
+        source = BOPFrameSource(root, split, cfg.min_visib_fract, cfg.min_valid_points, cfg.obj_ids)
+        objects = load_object_table(root, cfg.obj_ids, cfg.n_model_points, cfg.n_fps_keypoints)
+        super().__init__(source, objects, cfg, train, seed, name=str(Path(root) / split))
+
+
+def worker_init_fn(worker_id: int) -> None:
+    """For ``DataLoader(worker_init_fn=...)``: one OpenCV thread per worker process."""
+    cv2.setNumThreads(1)
