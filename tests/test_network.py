@@ -1,0 +1,151 @@
+import pytest
+import torch
+
+from rede.network import (NetworkConfig, PRESETS, REDENet, count_parameters, sample_pixels)
+from sim.config import from_dict, to_dict
+
+K = 9
+
+
+def _inputs(B, N, S, n_objects, seed=0, obj=None):
+    g = torch.Generator().manual_seed(seed)
+    rgb = torch.randn(B, 3, S, S, generator=g)
+    points = torch.randn(B, N, 3, generator=g) * 0.05 + torch.tensor([0.0, 0.0, 0.8])
+    choose = torch.randint(0, S * S, (B, N), generator=g)
+    if obj is None:
+        obj = torch.arange(B) % n_objects
+    return rgb, points, choose, torch.as_tensor(obj, dtype=torch.long)
+
+
+# tiny sizes keep the resnet18 preset fast on two CPU cores
+CASES = [("light", 128, 100), ("resnet18", 64, 64)]
+
+
+@pytest.fixture(scope="module", params=[c[0] for c in CASES])
+def preset_case(request):
+    preset, S, N = next(c for c in CASES if c[0] == request.param)
+    torch.manual_seed(0)
+    return REDENet(NetworkConfig(preset=preset, n_objects=2, num_keypoints=K)), S, N
+
+
+@pytest.mark.parametrize("B", [1, 4])
+def test_output_shapes_and_normalised_confidence(preset_case, B):
+    net, S, N = preset_case
+    net.train()
+    out = net(*_inputs(B, N, S, 2, seed=B))
+    E = net.cfg.emb_dim
+    assert out["offsets"].shape == (B, N, K, 3) and out["offsets"].dtype == torch.float32
+    assert out["conf"].shape == (B, N, K) and out["conf"].dtype == torch.float32
+    assert out["embedding"].shape == (B, N, E)
+    assert out["center"].shape == (B, 3)
+    for v in out.values():
+        assert torch.isfinite(v).all()
+    assert (out["conf"] > 0).all()
+    torch.testing.assert_close(out["conf"].sum(dim=1), torch.ones(B, K), atol=1e-4, rtol=0)
+
+
+def test_obj_index_selects_heads_and_batches_mix_objects(preset_case):
+    net, S, N = preset_case
+    net.eval()
+    rgb, points, choose, _ = _inputs(1, N, S, 2, seed=7)
+    with torch.no_grad():
+        o0 = net(rgb, points, choose, torch.tensor([0]))
+        o2 = net(rgb, points, choose, torch.tensor([1]))
+        both = net(rgb.expand(2, -1, -1, -1), points.expand(2, -1, -1),
+                   choose.expand(2, -1), torch.tensor([0, 1]))
+    assert (o0["offsets"] - o2["offsets"]).abs().max() > 1e-4
+    assert (o0["conf"] - o2["conf"]).abs().max() > 1e-6
+    torch.testing.assert_close(o0["embedding"], o2["embedding"])  # the shared part
+    torch.testing.assert_close(both["offsets"][0], o0["offsets"][0], atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(both["offsets"][1], o2["offsets"][0], atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(both["conf"][1], o2["conf"][0], atol=1e-6, rtol=1e-4)
+
+
+def test_translation_invariant_offsets(preset_case):
+    net, S, N = preset_case
+    net.eval()
+    rgb, points, choose, obj = _inputs(2, N, S, 2, seed=3)
+    shift = torch.tensor([0.3, -0.2, 0.5])
+    with torch.no_grad():
+        a = net(rgb, points, choose, obj)
+        b = net(rgb, points + shift, choose, obj)
+    torch.testing.assert_close(a["offsets"], b["offsets"], atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(b["center"] - a["center"], shift.expand(2, 3), atol=1e-5, rtol=0)
+
+
+def test_embed_matches_forward_embedding(preset_case):
+    net, S, N = preset_case
+    net.eval()
+    rgb, points, choose, obj = _inputs(2, N, S, 2, seed=4)
+    with torch.no_grad():
+        torch.testing.assert_close(net.embed(rgb, choose), net(rgb, points, choose, obj)["embedding"])
+
+
+def test_gradients_reach_every_parameter(preset_case):
+    net, S, N = preset_case
+    net.train()
+    net.zero_grad()
+    rgb, points, choose, obj = _inputs(2, N, S, 2, seed=5, obj=[0, 1])
+    out = net(rgb, points, choose, obj)
+    w = torch.randn(out["conf"].shape, generator=torch.Generator().manual_seed(1))
+    # conf sums to 1 over points, so weight it: a plain sum would have zero gradient
+    loss = out["offsets"].square().mean() + (w * out["conf"]).sum()
+    loss.backward()
+    for name, p in net.named_parameters():
+        assert p.grad is not None, name
+        assert torch.isfinite(p.grad).all(), name
+        assert p.grad.abs().max() > 0, name
+
+
+def test_sample_pixels_exact_at_full_resolution_and_interpolates_strided_maps():
+    g = torch.Generator().manual_seed(0)
+    H, W = 12, 16
+    fmap = torch.randn(2, 5, H, W, generator=g)
+    choose = torch.randint(0, H * W, (2, 30), generator=g)
+    exact = fmap.flatten(2).gather(2, choose.unsqueeze(1).expand(-1, 5, -1)).transpose(1, 2)
+    torch.testing.assert_close(sample_pixels(fmap, choose, (H, W)), exact)
+    # stride-4 map holding each feature pixel's centre in image coordinates (u, v): bilinear
+    # sampling of a linear function is exact away from the border
+    s = 4
+    j = torch.arange(W // s, dtype=torch.float32) * s + (s - 1) / 2
+    i = torch.arange(H // s, dtype=torch.float32) * s + (s - 1) / 2
+    coarse = torch.stack([j.expand(H // s, -1), i[:, None].expand(-1, W // s)])[None]
+    v, u = torch.meshgrid(torch.arange(2, H - 2), torch.arange(2, W - 2), indexing="ij")
+    pick = (v * W + u).reshape(1, -1)
+    got = sample_pixels(coarse, pick, (H, W))[0]
+    want = torch.stack([u.reshape(-1), v.reshape(-1)], dim=-1).float()
+    torch.testing.assert_close(got, want, atol=1e-4, rtol=0)
+
+
+def test_config_presets_and_validation():
+    cfg = NetworkConfig(preset="light").resolved()
+    assert cfg.fusion_dim == PRESETS["light"]["fusion_dim"] and cfg.emb_dim is not None
+    custom = from_dict(NetworkConfig, {"preset": "light", "head_dims": [32, 16], "n_objects": 4})
+    assert custom.resolved().head_dims == (32, 16)
+    assert from_dict(NetworkConfig, to_dict(cfg)).resolved() == cfg
+    with pytest.raises(ValueError, match="preset"):
+        NetworkConfig(preset="vgg").resolved()
+    with pytest.raises(ValueError, match="cnn_widths"):
+        NetworkConfig(cnn_widths=(8, 16)).resolved()
+
+
+def test_input_validation():
+    net = REDENet(NetworkConfig(n_objects=2))
+    rgb, points, choose, _ = _inputs(1, 20, 32, 2)
+    with pytest.raises(ValueError, match="obj_index"):
+        net(rgb, points, choose, torch.tensor([2]))
+    with pytest.raises(ValueError, match="choose"):
+        net(rgb, points, choose + 32 * 32, torch.tensor([0]))
+    with pytest.raises(ValueError, match="points"):
+        net(rgb, points[:, :10], choose, torch.tensor([0]))
+
+
+def test_light_model_size_budget():
+    net = REDENet(NetworkConfig(preset="light", n_objects=21))
+    n = count_parameters(net)
+    assert 1e5 < n < 5e6
+    assert n * 4 <= 25 * 2 ** 20  # float32 checkpoint within 25 MB
+    for p in net.cnn.parameters():
+        p.requires_grad_(False)
+    assert count_parameters(net) == n - sum(p.numel() for p in net.cnn.parameters())
+    assert count_parameters(net, trainable_only=False) == n
