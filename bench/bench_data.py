@@ -2,7 +2,7 @@
 
     python bench/bench_data.py [--repeats 200]
 
-Reports milliseconds per sample for :func:`rede.data.crop_and_sample` alone (the inference
+Reports wall and CPU milliseconds per sample (CPU is the fairer figure on a shared machine) for :func:`rede.data.crop_and_sample` alone (the inference
 preprocessing; target < 5 ms), with training augmentation, with a noisy mask, and for a whole
 :class:`rede.data.BOPPoseDataset` item including image decoding (JPEG RGB, PNG depth/mask).
 """
@@ -43,12 +43,17 @@ def synthetic_frame(rng: np.random.Generator):
     return rgb, depth, mask
 
 
-def timeit(fn, repeats: int) -> float:
+def timeit(fn, repeats: int) -> tuple[float, float]:
+    """(wall, CPU) milliseconds per call; CPU time is the fairer figure on a shared machine."""
     fn()
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     for _ in range(repeats):
         fn()
-    return (time.perf_counter() - t) / repeats * 1000.0
+    return ((time.perf_counter() - t) / repeats * 1000.0, (time.process_time() - c) / repeats * 1000.0)
+
+
+def show(S, name: str, ms: tuple[float, float], note: str = "") -> None:
+    print(f"S={S:>3}  {name:36s} wall {ms[0]:6.2f} ms  cpu {ms[1]:6.2f} ms  {note}")
 
 
 def main(argv=None) -> int:
@@ -69,7 +74,7 @@ def main(argv=None) -> int:
             ("degrade_mask", timeit(lambda: degrade_mask(mask, rng, MaskNoiseConfig()), args.repeats)),
         ]
         for name, ms in r:
-            print(f"S={S:3d}  {name:36s} {ms:6.2f} ms")
+            show(S, name, ms)
     with tempfile.TemporaryDirectory() as d:
         root = Path(d)
         (root / "models").mkdir()
@@ -86,9 +91,9 @@ def main(argv=None) -> int:
             ds = BOPPoseDataset(root, "test", DataConfig(crop_size=128), train=train)
             i = iter(range(10**9))
             ms = timeit(lambda: ds[next(i) % len(ds)], max(20, args.repeats // 4))
-            print(f"S=128  {name:36s} {ms:6.2f} ms  (includes JPEG/PNG decoding)")
+            show(128, name, ms, "(includes JPEG/PNG decoding)")
         ms = timeit(lambda: ds.source.load(0), max(20, args.repeats // 4))
-        print(f"       {'image decoding alone':36s} {ms:6.2f} ms")
+        show("", "image decoding alone", ms)
     return 0
 
 

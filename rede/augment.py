@@ -62,15 +62,21 @@ class AugmentConfig:
 
 # --------------------------------------------------------------------------- photometric
 def color_jitter(rgb: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
-    """(H, W, 3) uint8 RGB -> (H, W, 3) uint8, with random brightness, contrast, saturation, hue."""
-    img = rgb.astype(np.float32) * np.float32(rng.uniform(1 - cfg.brightness, 1 + cfg.brightness))
-    c = np.float32(rng.uniform(1 - cfg.contrast, 1 + cfg.contrast))
-    mean = np.float32((img @ _GRAY).mean())
-    img = (img - mean) * c + mean
-    s = np.float32(rng.uniform(1 - cfg.saturation, 1 + cfg.saturation))
-    gray = (img @ _GRAY)[..., None]
-    img = gray + (img - gray) * s
-    out = np.clip(img, 0, 255).round().astype(np.uint8)
+    """(H, W, 3) uint8 RGB -> (H, W, 3) uint8, with random brightness, contrast, saturation, hue.
+
+    Brightness ``x * b``, contrast ``(x - m) * c + m`` (``m`` the mean grey level) and
+    saturation ``g + (x - g) * s`` (``g`` the pixel's grey level) are applied in that order,
+    folded into one affine colour transform (``cv2.transform``, saturating); then the hue is
+    rotated in HSV.
+    """
+    b = rng.uniform(1 - cfg.brightness, 1 + cfg.brightness)
+    c = rng.uniform(1 - cfg.contrast, 1 + cfg.contrast)
+    s = rng.uniform(1 - cfg.saturation, 1 + cfg.saturation)
+    img = np.ascontiguousarray(rgb, np.uint8)
+    mean_gray = float(np.dot(cv2.mean(img)[:3], _GRAY))
+    sat = s * np.eye(3) + (1 - s) * np.outer(np.ones(3), _GRAY)   # sat @ (1, 1, 1) = (1, 1, 1)
+    affine = np.concatenate([c * b * sat, np.full((3, 1), (1 - c) * b * mean_gray)], 1)
+    out = cv2.transform(img, affine)
     if cfg.hue > 0:
         shift = int(round(rng.uniform(-cfg.hue, cfg.hue) * 180))  # OpenCV hue: 0..179
         if shift:

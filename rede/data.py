@@ -27,7 +27,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Optional, Protocol
 
 import cv2
 import numpy as np
@@ -78,7 +78,8 @@ class DataConfig:
         "help": "model surface points per object (loss / residuals)"})
     n_fps_keypoints: int = field(default=8, metadata={
         "help": "farthest-point keypoints per object (the box centre is added)"})
-    obj_ids: tuple[int, ...] | None = field(default=None, metadata={
+    # typing.Optional, not "| None": sim.config's CLI helper only recognises typing.Union
+    obj_ids: Optional[tuple[int, ...]] = field(default=None, metadata={
         "help": "use only these object ids (default: all models)"})
 
     def __post_init__(self):
