@@ -1,0 +1,160 @@
+"""REDE's training loss: keypoint-offset regression plus a pose loss through the DOE.
+
+``total = offset + beta * mean_b(trans_b + alpha * rot_b)`` (Hua et al., RA-L 2021; the
+published code trains on ``10 * offset + (trans + 0.01 rot)``, the same balance):
+
+- ``offset``: smooth-L1 between predicted and target point -> keypoint offsets, a plain mean
+  over batch, points, keypoints and coordinates (the published code's vertex loss; its
+  ``sigma = 1`` is ``smooth_l1_beta = 1.0`` metre, i.e. ``0.5 d^2`` for every realistic error);
+- ``trans = |t - t_gt|`` (metres) and ``rot = |R R_gt^T - I|_F`` (dimensionless, ``2 sqrt(2)
+  sin(theta / 2)`` for a rotation error ``theta``), with ``(R, t)`` the DOE's pose, which
+  maps model points to the camera, ``s = R m + t``.
+
+Symmetric objects: a pose that is right up to the object's symmetry costs nothing.
+
+- With ``sym_transforms (B, S, 4, 4)`` (model -> model, metres, identity included; rows masked
+  out by ``sym_mask (B, S)`` are padding) a symmetric sample whose set holds at least two
+  transforms takes ``min_s trans_s + alpha rot_s`` against the equivalent ground truths
+  ``(R_gt S_R, t_gt + R_gt S_t)``.
+- Otherwise (no transforms, or only the identity: continuous symmetries are not listed) the
+  rotation term is the ADD-S-style ``sqrt(3) * rms_i min_j |R c_i - R_gt c_j| / rho`` over the
+  model points ``c`` centred on their centroid, ``rho`` their RMS radius, and the translation
+  term is the centroid's error ``|(R m0 + t) - (R_gt m0 + t_gt)|`` (any symmetry of a shape
+  fixes its centroid ``m0``; equal to ``|t - t_gt|`` when the model origin is the centroid).
+  The ``sqrt(3) / rho`` scale makes it equal ``|R R_gt^T - I|_F`` when nearest neighbours are
+  the true correspondences and the points' second moment is isotropic, since then
+  ``mean_i |dR c_i - c_i|^2 = rho^2 |dR - I|_F^2 / 3``.
+
+The pose is an input, so this module does not depend on the solver (:mod:`rede.doe`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from rede.geometry import nearest_neighbors, safe_norm
+
+
+@dataclass
+class LossConfig:
+    """Weights of the REDE loss."""
+    alpha: float = field(default=0.01, metadata={
+        "help": "weight of the rotation term inside the pose loss"})
+    beta: float = field(default=0.1, metadata={
+        "help": "weight of the pose loss relative to the offset loss"})
+    smooth_l1_beta: float = field(default=1.0, metadata={
+        "help": "smooth-L1 threshold in metres (quadratic below, linear above; 0 = L1)"})
+    use_pose_loss: bool = field(default=True, metadata={
+        "help": "add the pose loss (needs the DOE pose); off = offset loss only"})
+
+    def __post_init__(self):
+        for name in ("alpha", "beta", "smooth_l1_beta"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"LossConfig.{name} must be >= 0, got {getattr(self, name)}")
+
+
+def offset_loss(offsets: Tensor, targets: Tensor, smooth_l1_beta: float = 1.0) -> Tensor:
+    """Mean smooth-L1 over every element: offsets, targets (B, N, K, 3) -> scalar."""
+    if offsets.shape != targets.shape:
+        raise ValueError(f"offset_loss: prediction {tuple(offsets.shape)} and target "
+                         f"{tuple(targets.shape)} differ")
+    return F.smooth_l1_loss(offsets, targets.to(offsets.dtype), beta=smooth_l1_beta)
+
+
+def rotation_distance(R: Tensor, R_gt: Tensor) -> Tensor:
+    """``|R R_gt^T - I|_F``: R, R_gt (..., 3, 3) -> (...) (finite gradient at 0)."""
+    eye = torch.eye(3, dtype=R.dtype, device=R.device)
+    return safe_norm((R @ R_gt.transpose(-1, -2) - eye).flatten(-2))
+
+
+def symmetric_rotation_distance(R: Tensor, R_gt: Tensor, model_points: Tensor) -> Tensor:
+    """ADD-S-style rotation error scaled like :func:`rotation_distance` (see module docstring).
+
+    R, R_gt (B, 3, 3), model_points (B, M, 3) -> (B,).
+    """
+    centred = model_points - model_points.mean(dim=1, keepdim=True)
+    rho = centred.square().sum(-1).mean(-1).clamp_min(1e-12).sqrt()
+    pred = centred @ R.transpose(-1, -2)
+    gt = centred @ R_gt.transpose(-1, -2)
+    dist, _ = nearest_neighbors(pred, gt.detach())
+    return 3.0 ** 0.5 * _safe_sqrt(dist.square().mean(-1)) / rho
+
+
+def _safe_sqrt(x: Tensor) -> Tensor:
+    pos = x > 0
+    return torch.where(pos, torch.where(pos, x, torch.ones_like(x)).sqrt(), torch.zeros_like(x))
+
+
+def pose_terms(R: Tensor, t: Tensor, R_gt: Tensor, t_gt: Tensor, symmetric: Tensor,
+               model_points: Tensor, alpha: float = 0.01, sym_transforms: Tensor | None = None,
+               sym_mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """Per-sample translation and rotation terms of the pose loss, symmetry-aware.
+
+    R, R_gt (B, 3, 3), t, t_gt (B, 3), symmetric (B,) bool, model_points (B, M, 3),
+    sym_transforms (B, S, 4, 4) or None, sym_mask (B, S) bool or None -> (trans (B,), rot (B,)).
+    ``alpha`` only picks the best symmetry transform (``min_s trans_s + alpha rot_s``).
+    """
+    B = R.shape[0]
+    R_gt, t_gt = R_gt.to(R.dtype), t_gt.to(t.dtype)
+    symmetric = symmetric.reshape(B).bool().to(R.device)
+    trans = safe_norm(t - t_gt)
+    rot = rotation_distance(R, R_gt)
+    discrete = torch.zeros_like(symmetric)
+    if sym_transforms is not None:
+        S = sym_transforms.shape[1]
+        if sym_transforms.shape != (B, S, 4, 4):
+            raise ValueError(f"pose_terms: sym_transforms must be (B, S, 4, 4) with B = {B}, "
+                             f"got {tuple(sym_transforms.shape)}")
+        mask = torch.ones(B, S, dtype=torch.bool, device=R.device) if sym_mask is None \
+            else sym_mask.reshape(B, S).bool().to(R.device)
+        discrete = symmetric & (mask.sum(-1) >= 2)
+        if bool(discrete.any()):
+            T = sym_transforms.to(R.dtype)
+            R_eq = R_gt.unsqueeze(1) @ T[..., :3, :3]                              # (B, S, 3, 3)
+            t_eq = t_gt.unsqueeze(1) + (R_gt.unsqueeze(1) @ T[..., :3, 3:]).squeeze(-1)
+            trans_s = safe_norm(t.unsqueeze(1) - t_eq)
+            rot_s = rotation_distance(R.unsqueeze(1), R_eq)
+            cost = torch.where(mask, trans_s + alpha * rot_s, torch.full_like(trans_s, torch.inf))
+            best = cost.argmin(-1, keepdim=True)
+            trans = torch.where(discrete, trans_s.gather(1, best).squeeze(1), trans)
+            rot = torch.where(discrete, rot_s.gather(1, best).squeeze(1), rot)
+    nearest = symmetric & ~discrete
+    if bool(nearest.any()):
+        idx = nearest.nonzero().squeeze(1)
+        m = model_points[idx].to(R.dtype)
+        m0 = m.mean(dim=1)                                                          # (b, 3)
+        c_pred = (R[idx] @ m0.unsqueeze(-1)).squeeze(-1) + t[idx]
+        c_gt = (R_gt[idx] @ m0.unsqueeze(-1)).squeeze(-1) + t_gt[idx]
+        trans = trans.index_put((idx,), safe_norm(c_pred - c_gt))
+        rot = rot.index_put((idx,), symmetric_rotation_distance(R[idx], R_gt[idx], m))
+    return trans, rot
+
+
+def rede_loss(offsets: Tensor, kp_targets: Tensor, R: Tensor | None, t: Tensor | None,
+              R_gt: Tensor, t_gt: Tensor, symmetric: Tensor, model_points: Tensor,
+              cfg: LossConfig | None = None, sym_transforms: Tensor | None = None,
+              sym_mask: Tensor | None = None) -> dict[str, Tensor]:
+    """The REDE loss for a batch.
+
+    offsets, kp_targets (B, N, K, 3) metres; R, R_gt (B, 3, 3); t, t_gt (B, 3) metres (``R``,
+    ``t`` may be None when ``cfg.use_pose_loss`` is off); symmetric (B,) bool; model_points
+    (B, M, 3) model frame, metres; sym_transforms (B, S, 4, 4) / sym_mask (B, S): see
+    :func:`pose_terms` -> dict of scalars ``total, offset, pose, trans, rot`` (the last three
+    batch means; zero when no pose is given).
+    """
+    cfg = cfg or LossConfig()
+    off = offset_loss(offsets, kp_targets, cfg.smooth_l1_beta)
+    zero = off.new_zeros(())
+    if R is None or t is None:
+        if cfg.use_pose_loss:
+            raise ValueError("rede_loss: use_pose_loss is on but no pose (R, t) was given")
+        return {"total": off, "offset": off, "pose": zero, "trans": zero, "rot": zero}
+    trans, rot = pose_terms(R, t, R_gt, t_gt, symmetric, model_points, cfg.alpha,
+                            sym_transforms, sym_mask)
+    trans, rot = trans.mean(), rot.mean()
+    pose = trans + cfg.alpha * rot
+    total = off + cfg.beta * pose if cfg.use_pose_loss else off
+    return {"total": total, "offset": off, "pose": pose, "trans": trans, "rot": rot}

@@ -1,0 +1,181 @@
+import math
+
+import pytest
+import roma
+import torch
+
+from rede.loss import (LossConfig, offset_loss, pose_terms, rede_loss, rotation_distance,
+                       symmetric_rotation_distance)
+
+
+def _rz(deg):
+    return roma.rotvec_to_rotmat(torch.tensor([0.0, 0.0, math.radians(deg)]))
+
+
+def _cylinder(n_angles=36, n_heights=5, radius=0.04, height=0.1):
+    """Surface points of a cylinder around z, on a grid invariant under 10-degree turns."""
+    a = torch.arange(n_angles) * (2 * math.pi / n_angles)
+    z = torch.linspace(-height / 2, height / 2, n_heights)
+    side = torch.stack([radius * a.cos()[:, None].expand(-1, n_heights),
+                        radius * a.sin()[:, None].expand(-1, n_heights),
+                        z.expand(n_angles, -1)], dim=-1).reshape(-1, 3)
+    return side
+
+
+def _box(center=(0.0, 0.0, 0.0)):
+    """An asymmetric-looking box (0.1 x 0.06 x 0.03 m) grid, symmetric under 180 deg about z."""
+    g = torch.meshgrid(torch.linspace(-0.05, 0.05, 5), torch.linspace(-0.03, 0.03, 4),
+                       torch.linspace(-0.015, 0.015, 3), indexing="ij")
+    return torch.stack(g, -1).reshape(-1, 3) + torch.tensor(center)
+
+
+def _random_pose(seed):
+    g = torch.Generator().manual_seed(seed)
+    return roma.rotvec_to_rotmat(torch.randn(3, generator=g)), torch.randn(3, generator=g) * 0.1
+
+
+def test_perfect_prediction_costs_nothing_and_has_finite_gradients():
+    g = torch.Generator().manual_seed(0)
+    B, N, K = 3, 50, 9
+    targets = torch.randn(B, N, K, 3, generator=g) * 0.05
+    offsets = targets.clone().requires_grad_(True)
+    rotvec = torch.randn(B, 3, generator=g)
+    R_gt, t_gt = roma.rotvec_to_rotmat(rotvec), torch.randn(B, 3, generator=g)
+    rv = rotvec.clone().requires_grad_(True)
+    t = t_gt.clone().requires_grad_(True)
+    model = _cylinder().expand(B, -1, -1)
+    out = rede_loss(offsets, targets, roma.rotvec_to_rotmat(rv), t, R_gt, t_gt,
+                    torch.tensor([False, True, True]), model)
+    for key in ("total", "offset", "pose", "trans", "rot"):
+        assert out[key].shape == () and float(out[key].detach()) < 1e-5, key
+    out["total"].backward()
+    for grad in (offsets.grad, rv.grad, t.grad):
+        assert torch.isfinite(grad).all()
+
+
+def test_smooth_l1_quadratic_below_threshold_linear_above():
+    pred = torch.zeros(1, 1, 1, 3)
+    target = torch.tensor([0.01, -0.03, 0.2]).view(1, 1, 1, 3)
+    beta = 0.05
+    want = (0.5 * 0.01 ** 2 / beta + 0.5 * 0.03 ** 2 / beta + (0.2 - 0.5 * beta)) / 3
+    assert float(offset_loss(pred, target, beta)) == pytest.approx(want, rel=1e-5)
+    assert float(offset_loss(pred, target, 0.0)) == pytest.approx((0.01 + 0.03 + 0.2) / 3, rel=1e-5)
+    # the published default (sigma = 1): half the squared error for errors under a metre
+    assert float(offset_loss(pred, target, 1.0)) == pytest.approx(
+        0.5 * (0.01 ** 2 + 0.03 ** 2 + 0.2 ** 2) / 3, rel=1e-5)
+    with pytest.raises(ValueError):
+        offset_loss(pred, target[..., :2], beta)
+
+
+def test_total_combines_terms_with_alpha_and_beta():
+    R_gt, t_gt = _random_pose(1)
+    R, t = R_gt @ _rz(30), t_gt + torch.tensor([0.02, 0.0, 0.0])
+    off = torch.full((1, 10, 9, 3), 0.1)
+    cfg = LossConfig(alpha=0.5, beta=2.0, smooth_l1_beta=0.0)
+    out = rede_loss(off, torch.zeros_like(off), R[None], t[None], R_gt[None], t_gt[None],
+                    torch.tensor([False]), _box()[None], cfg)
+    rot = 2 * math.sqrt(2) * math.sin(math.radians(15))  # |R - I|_F for a 30 degree turn
+    assert float(out["rot"]) == pytest.approx(rot, rel=1e-4)
+    assert float(out["trans"]) == pytest.approx(0.02, rel=1e-4)
+    assert float(out["offset"]) == pytest.approx(0.1, rel=1e-5)
+    assert float(out["total"]) == pytest.approx(0.1 + 2.0 * (0.02 + 0.5 * rot), rel=1e-4)
+    off_only = rede_loss(off, torch.zeros_like(off), None, None, R_gt[None], t_gt[None],
+                         torch.tensor([False]), _box()[None], LossConfig(use_pose_loss=False))
+    assert float(off_only["total"]) == pytest.approx(float(off_only["offset"]))
+    with pytest.raises(ValueError, match="pose"):
+        rede_loss(off, torch.zeros_like(off), None, None, R_gt[None], t_gt[None],
+                  torch.tensor([False]), _box()[None])
+
+
+def test_cylinder_turned_about_its_axis_is_free_only_when_symmetric():
+    R_gt, t_gt = _random_pose(2)
+    rv = roma.rotmat_to_rotvec(R_gt @ _rz(90)).requires_grad_(True)
+    t = t_gt.clone().requires_grad_(True)
+    R = roma.rotvec_to_rotmat(rv)
+    model = _cylinder()[None]
+    trans, rot = pose_terms(R[None].expand(2, -1, -1), t[None].expand(2, -1), R_gt.expand(2, 3, 3),
+                            t_gt.expand(2, 3), torch.tensor([True, False]), model.expand(2, -1, -1))
+    assert float(rot[0].detach()) < 1e-4 and float(trans[0].detach()) < 1e-6  # symmetric: ~0
+    assert float(rot[1].detach()) == pytest.approx(2.0, rel=1e-4)  # asymmetric: |Rz(90)-I|_F
+    (trans + 0.01 * rot).sum().backward()
+    assert torch.isfinite(rv.grad).all() and torch.isfinite(t.grad).all()
+    # a tilt of the axis is still punished by the symmetric form
+    tilt = R_gt @ roma.rotvec_to_rotmat(torch.tensor([math.radians(20), 0.0, 0.0]))
+    _, rot_tilt = pose_terms(tilt[None], t_gt[None], R_gt[None], t_gt[None],
+                             torch.tensor([True]), model)
+    assert float(rot_tilt) > 0.1
+
+
+def test_symmetric_rotation_term_is_scaled_like_the_frobenius_term():
+    # cube vertices: isotropic second moment, and nearest neighbours are the true
+    # correspondences for a small turn, so both forms must agree exactly
+    cube = torch.cartesian_prod(*[torch.tensor([-0.05, 0.05])] * 3)[None]
+    R_gt, _ = _random_pose(3)
+    R = R_gt @ roma.rotvec_to_rotmat(torch.tensor([0.05, -0.08, 0.1]))
+    torch.testing.assert_close(symmetric_rotation_distance(R[None], R_gt[None], cube),
+                               rotation_distance(R[None], R_gt[None]), atol=1e-5, rtol=1e-4)
+
+
+def test_discrete_symmetry_transforms_with_off_centre_model():
+    c = torch.tensor([0.05, 0.02, 0.0])
+    model = _box(tuple(c.tolist()))[None]
+    # 180 degrees about the z axis through the centroid c: m -> Rz m + (c - Rz c)
+    S = torch.eye(4)
+    S[:3, :3] = _rz(180)
+    S[:3, 3] = c - _rz(180) @ c
+    syms = torch.stack([torch.eye(4), S])[None]
+    R_gt, t_gt = _random_pose(4)
+    R, t = R_gt @ S[:3, :3], t_gt + R_gt @ S[:3, 3]  # the same set of scene points
+    args = (R[None], t[None], R_gt[None], t_gt[None])
+    trans, rot = pose_terms(*args, torch.tensor([True]), model, sym_transforms=syms)
+    assert float(trans) < 1e-6 and float(rot) < 1e-5
+    trans_nn, rot_nn = pose_terms(*args, torch.tensor([True]), model)  # nearest-neighbour form
+    assert float(trans_nn) < 1e-6 and float(rot_nn) < 1e-5
+    trans_a, rot_a = pose_terms(*args, torch.tensor([False]), model, sym_transforms=syms)
+    assert float(rot_a) == pytest.approx(2 * math.sqrt(2), rel=1e-4)
+    assert float(trans_a) == pytest.approx(float((R_gt @ S[:3, 3]).norm()), rel=1e-4)
+    # a quarter turn is not a symmetry of the box: both forms still see an error
+    Rq = R_gt @ _rz(90)
+    _, rot_q = pose_terms(Rq[None], t_gt[None], R_gt[None], t_gt[None], torch.tensor([True]),
+                          model, sym_transforms=syms)
+    _, rot_q_nn = pose_terms(Rq[None], t_gt[None], R_gt[None], t_gt[None], torch.tensor([True]),
+                             model)
+    assert float(rot_q) == pytest.approx(2.0, rel=1e-4) and float(rot_q_nn) > 0.3
+
+
+def test_masked_transforms_are_ignored_and_identity_only_sets_use_nearest_neighbours():
+    model = _box()[None]
+    R_gt, t_gt = _random_pose(5)
+    R = R_gt @ _rz(90)
+    args = (R[None], t_gt[None], R_gt[None], t_gt[None], torch.tensor([True]), model)
+    bogus = torch.eye(4)
+    bogus[:3, :3] = _rz(90)  # would make the wrong pose look right
+    syms = torch.stack([torch.eye(4), bogus])[None]
+    _, rot_used = pose_terms(*args, sym_transforms=syms)
+    assert float(rot_used) < 1e-5
+    _, rot_masked = pose_terms(*args, sym_transforms=syms, sym_mask=torch.tensor([[True, False]]))
+    _, rot_nn = pose_terms(*args)
+    torch.testing.assert_close(rot_masked, rot_nn)
+    assert float(rot_nn) > 0.3
+
+
+def test_batch_terms_equal_per_sample_terms():
+    B = 4
+    poses = [_random_pose(10 + i) for i in range(B)]
+    R_gt = torch.stack([p[0] for p in poses])
+    t_gt = torch.stack([p[1] for p in poses])
+    R = R_gt @ roma.rotvec_to_rotmat(torch.randn(B, 3, generator=torch.Generator().manual_seed(0)) * 0.3)
+    t = t_gt + 0.01
+    sym = torch.tensor([True, False, True, False])
+    model = torch.stack([_cylinder(12, 5), _cylinder(12, 5), _box(), _box()])  # 60 points each
+    trans, rot = pose_terms(R, t, R_gt, t_gt, sym, model)
+    for i in range(B):
+        ti, ri = pose_terms(R[i:i + 1], t[i:i + 1], R_gt[i:i + 1], t_gt[i:i + 1], sym[i:i + 1],
+                            model[i:i + 1])
+        torch.testing.assert_close(trans[i:i + 1], ti)
+        torch.testing.assert_close(rot[i:i + 1], ri)
+
+
+def test_config_rejects_negative_weights():
+    with pytest.raises(ValueError, match="alpha"):
+        LossConfig(alpha=-1.0)
