@@ -2,8 +2,9 @@
 
     python bench/bench_data.py [--repeats 200]
 
-Reports wall and CPU milliseconds per sample (CPU is the fairer figure on a shared machine) for :func:`rede.data.crop_and_sample` alone (the inference
-preprocessing; target < 5 ms), with training augmentation, with a noisy mask, and for a whole
+Reports wall and CPU milliseconds per sample (CPU time is the fairer figure on a shared
+machine) for :func:`rede.data.crop_and_sample` alone (the inference preprocessing; target
+< 5 ms), with training augmentation, for a noisy mask, and for a whole
 :class:`rede.data.BOPPoseDataset` item including image decoding (JPEG RGB, PNG depth/mask).
 """
 from __future__ import annotations
