@@ -111,7 +111,6 @@ def load_objects(source: str | Path | None = None, units: str = "m",
         specs = _load_ycb_folder(folder, **opts)
     else:
         specs = _load_mesh_folder(folder, UNITS[units], **opts)
-    _check_unique_ids(specs, folder)
     return sorted(specs, key=lambda s: s.obj_id)
 
 
@@ -283,7 +282,7 @@ def _load_ycb_folder(folder: Path, cache_dir: Path, vhacd_resolution: int,
         names = dirs
     if not names:
         raise ObjectSetError(f"no objects in YCB folder {folder}")
-    specs = []
+    entries = []                      # validate everything before any slow work
     for index, name in enumerate(names, start=1):
         sub = folder / name / YCB_SUBDIR
         mesh_path = sub / "textured.obj"
@@ -294,7 +293,11 @@ def _load_ycb_folder(folder: Path, cache_dir: Path, vhacd_resolution: int,
         if not any(p.suffix.lower() != ".mtl" for p in obj_material_files(mesh_path)):
             raise ObjectSetError(f"texture missing for {mesh_path} (textured.mtl names none)")
         entry = (meta or {}).get(name, {})
-        stl = sub / "textured_vhacd.stl"
+        entries.append((name, int(entry.get("ycbv_obj_id", index)), mesh_path, entry))
+    _check_unique_ids([(name, obj_id) for name, obj_id, _, _ in entries], folder)
+    specs = []
+    for name, obj_id, mesh_path, entry in entries:
+        stl = mesh_path.parent / "textured_vhacd.stl"
         if stl.is_file():
             collision = collision_obj_from_soup(stl, cache_dir)
         else:
@@ -302,8 +305,7 @@ def _load_ycb_folder(folder: Path, cache_dir: Path, vhacd_resolution: int,
         mass = entry.get("mass_kg")
         T = entry.get("T_g16k_to_ycbv")
         specs.append(ObjectSpec(
-            name=name, obj_id=int(entry.get("ycbv_obj_id", index)), mesh_path=mesh_path,
-            collision_path=collision, scale=1.0,
+            name=name, obj_id=obj_id, mesh_path=mesh_path, collision_path=collision, scale=1.0,
             mass=float(mass) if mass is not None else _mass_from_volume(mesh_path, 1.0, density),
             symmetric=bool(entry.get("symmetric_for_adds", False)),
             T_to_ycbv=tuple(float(x) for x in T) if T is not None else None))
@@ -317,10 +319,11 @@ def _load_mesh_folder(folder: Path, scale: float, cache_dir: Path, vhacd_resolut
                    and not p.stem.endswith(COLLISION_SUFFIXES))
     if not files:
         raise ObjectSetError(f"no meshes (*.obj, *.ply) or YCB objects in {folder}")
+    for path in files:                        # missing MTL / texture -> clear error, early
+        if path.suffix.lower() == ".obj":
+            obj_material_files(path)
     specs = []
     for index, path in enumerate(files, start=1):
-        if path.suffix.lower() == ".obj":
-            obj_material_files(path)           # missing MTL / texture -> clear error
         collision = _sibling_collision(path)
         if collision is not None:
             collision = collision_obj_from_soup(collision, cache_dir)
@@ -373,13 +376,13 @@ def _is_matrix16(value) -> bool:
             and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value))
 
 
-def _check_unique_ids(specs: list[ObjectSpec], folder: Path) -> None:
+def _check_unique_ids(named_ids: list[tuple[str, int]], folder: Path) -> None:
     seen: dict[int, str] = {}
-    for s in specs:
-        if s.obj_id in seen:
-            raise ObjectSetError(f"duplicate object id {s.obj_id} in {folder} "
-                                 f"({seen[s.obj_id]} and {s.name})")
-        seen[s.obj_id] = s.name
+    for name, obj_id in named_ids:
+        if obj_id in seen:
+            raise ObjectSetError(f"duplicate object id {obj_id} in {folder} "
+                                 f"({seen[obj_id]} and {name})")
+        seen[obj_id] = name
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -389,7 +392,8 @@ def _check_unique_ids(specs: list[ObjectSpec], folder: Path) -> None:
 def _load_mesh_cached(path: str, mtime_ns: int, scale: float):
     import trimesh
     try:
-        mesh = trimesh.load(path, force="mesh")
+        with np.errstate(invalid="ignore"):     # trimesh casts NaN uv while merging
+            mesh = trimesh.load(path, force="mesh")
     except Exception as e:  # noqa: BLE001 - trimesh raises many kinds
         raise ObjectSetError(f"cannot read mesh {path}: {e}") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
@@ -446,6 +450,7 @@ def write_text_atomic(path: Path, text: str) -> None:
     try:
         with os.fdopen(fd, "w") as f:
             f.write(text)
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -457,7 +462,7 @@ def _run_vhacd(src: Path, dst: Path, log_path: Path, resolution: int) -> None:
     import pybullet
     with _quiet_stdout():
         pybullet.vhacd(str(src), str(dst), str(log_path), resolution=int(resolution),
-                       maxNumVerticesPerCH=64, depth=20)
+                       maxNumVerticesPerCH=64, depth=10)
 
 
 @contextlib.contextmanager
