@@ -357,7 +357,7 @@ def load_rgb(path: Path) -> np.ndarray:
     im = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if im is None:
         raise BOPFormatError(f"cannot read image {path}")
-    return im[:, :, ::-1].copy()
+    return cv2.cvtColor(im, cv2.COLOR_BGR2RGB)
 
 
 def load_depth(path: Path, depth_scale: float) -> np.ndarray:
