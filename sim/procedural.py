@@ -331,7 +331,11 @@ def _write_object(obj: ProceduralObject, seed: int, folder: Path) -> None:
                                           "map_Kd texture_map.png\n")
         img = obj.texture(np.random.default_rng(1000 + seed))
         Image.fromarray(img).save(tmp / "texture_map.png", optimize=False)
-        hulls = [trimesh.convex.convex_hull(p + shift) for p in parts]
+        # parts shrunk by 1e-4 about their centroids so that no two share a vertex
+        # position: readers that split a collision mesh into connected components (or
+        # merge close vertices) still see each part on its own
+        hulls = [trimesh.convex.convex_hull(p.mean(0) + (p - p.mean(0)) * (1 - 1e-4) + shift)
+                 for p in parts]
         _write_parts_obj(tmp / "collision.obj", hulls)
         if folder.exists():                       # a stale, incomplete folder
             shutil.rmtree(folder, ignore_errors=True)
