@@ -1,0 +1,66 @@
+"""``rede assets``: object assets. Actions: ``fetch-ycb`` (download the YCB-Video models),
+``list`` (the object table of a source). A ``grasps`` action (grasp sets) comes later.
+
+Follows rede/cli.py's protocol: :func:`add_arguments` (argparse only) and :func:`run`.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="assets_action", metavar="ACTION")
+    parser.set_defaults(_assets_parser=parser)
+
+    p = sub.add_parser("fetch-ycb", help="download the 21 YCB-Video object models",
+                       description="Download the YCB-Video objects (google_16k meshes) from "
+                                   "the YCB site into the official layout, with objects.json.")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output folder (default: <cache>/ycb, cache = $REDE_CACHE_DIR or "
+                        "~/.cache/rede-sim)")
+    p.add_argument("--base-url", default=None,
+                   help="mirror of the YCB site (default: the YCB benchmarks S3 site)")
+    p.add_argument("--objects", nargs="+", default=None, metavar="ID",
+                   help="only these objects: YCB ids (006_mustard_bottle), short names or "
+                        "YCB-Video numbers (default: all 21)")
+    p.add_argument("--force", action="store_true", help="download again even if complete")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+    p = sub.add_parser("list", help="print the object table of an object source",
+                       description="Print id, name, mass, symmetry and diameter of each object.")
+    p.add_argument("--objects", default=None, metavar="SRC",
+                   help="'procedural', 'ycb' (the fetch-ycb folder) or a folder of meshes "
+                        "(default: $REDE_YCB_DIR, else procedural)")
+    p.add_argument("--units", default="m", choices=("m", "cm", "mm"),
+                   help="units of a plain mesh folder (default: m)")
+
+
+def run(args: argparse.Namespace) -> int:
+    action = getattr(args, "assets_action", None)
+    if action == "fetch-ycb":
+        return _fetch(args)
+    if action == "list":
+        return _list(args)
+    args._assets_parser.print_help()
+    return 2
+
+
+def _fetch(args) -> int:
+    from sim.ycb_fetch import YCB_BASE_URL, fetch_ycb, is_complete, resolve_ycb_ids
+    out = fetch_ycb(args.out, objects=args.objects, base_url=args.base_url or YCB_BASE_URL,
+                    force=args.force, progress=not args.quiet)
+    ids = resolve_ycb_ids(args.objects)
+    done = sum(is_complete(out / i) for i in ids)
+    print(f"{done}/{len(ids)} YCB-Video objects in {out}")
+    return 0
+
+
+def _list(args) -> int:
+    from sim.objects import load_objects, object_diameter
+    specs = load_objects(args.objects, units=args.units)
+    print(f"{'id':>3}  {'name':<26} {'mass_kg':>8}  {'symmetric':<9} {'diameter_mm':>11}")
+    for s in specs:
+        print(f"{s.obj_id:>3}  {s.name:<26} {s.mass:>8.3f}  {str(s.symmetric).lower():<9} "
+              f"{object_diameter(s) * 1000:>11.1f}")
+    return 0
