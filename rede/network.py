@@ -272,10 +272,10 @@ class DenseFusionFeat(nn.Module):
         self.local_dim = 2 * p0 + 2 * p1
 
     def forward(self, xyz: Tensor, emb: Tensor) -> tuple[Tensor, Tensor]:
-        g1, c1 = F.relu(self.geo1(xyz)), F.relu(self.col1(emb))
-        g2, c2 = F.relu(self.geo2(g1)), F.relu(self.col2(c1))
+        g1, c1 = F.relu_(self.geo1(xyz)), F.relu_(self.col1(emb))
+        g2, c2 = F.relu_(self.geo2(g1)), F.relu_(self.col2(c1))
         level2 = torch.cat([g2, c2], dim=-1)
-        g = F.relu(self.fuse2(F.relu(self.fuse1(level2))))
+        g = F.relu_(self.fuse2(F.relu_(self.fuse1(level2))))
         return torch.cat([g1, c1, level2], dim=-1), g.mean(dim=1)
 
 
@@ -306,9 +306,9 @@ class PointHead(nn.Module):
         self.last = PerObjectLinear(n_objects, hidden[-1], c_out)
 
     def forward(self, local: Tensor, glob: Tensor, obj: Tensor) -> Tensor:
-        x = F.relu(self.first_local(local) + self.first_global(glob).unsqueeze(1))
+        x = F.relu_(self.first_local(local) + self.first_global(glob).unsqueeze(1))
         for layer in self.hidden:
-            x = F.relu(layer(x))
+            x = F.relu_(layer(x))
         return self.last(x, obj)
 
 
