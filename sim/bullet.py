@@ -12,14 +12,15 @@ dynamics are right; the body keeps the rigid offset ``T_body_mesh`` and
 world), the pose the renderer and the BOP writer need.
 
 Collision meshes. PyBullet turns an STL (or a one-part OBJ) into a single convex hull, which
-would fill a bowl or a mug. A convex decomposition stored as one STL (YCB's
-``textured_vhacd.stl``) is therefore split into its convex parts and handed to PyBullet as a
-multi-part OBJ (one ``o`` per hull: a compound of convex hulls), written once per client into
-a temporary folder that :meth:`Bullet.close` removes.
+would fill a bowl or a mug, and a compound of 70 V-HACD parts per object makes a pile ten
+times slower to simulate than single hulls. The decomposition is therefore read as convex
+parts, merged where that changes the shape by less than ``PhysicsConfig.hull_tolerance``
+(:mod:`sim.hulls`, cached on disk) and handed to PyBullet as a multi-part OBJ (one ``o`` per
+hull: a compound of convex hulls), written once per client into a temporary folder that
+:meth:`Bullet.close` removes.
 """
 from __future__ import annotations
 
-import functools
 import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -30,6 +31,7 @@ import pybullet
 from pybullet_utils.bullet_client import BulletClient
 from scipy.spatial.transform import Rotation
 
+from sim.hulls import HullSet, load_hulls
 from sim.objects import ObjectSpec, ObjectSetError
 
 
@@ -45,6 +47,8 @@ class PhysicsConfig:
     restitution: float = field(default=0.0, metadata={"help": "bounciness in [0, 1]"})
     linear_damping: float = field(default=0.04, metadata={"help": "linear velocity damping"})
     angular_damping: float = field(default=0.04, metadata={"help": "angular velocity damping"})
+    hull_tolerance: float = field(default=0.006, metadata={
+        "help": "m a merged collision hull may reach outside the object (0: the decomposition as given)"})
 
 
 # ---------------------------------------------------------------- pose helpers (pure)
@@ -70,73 +74,6 @@ def invert_rigid(T: np.ndarray) -> np.ndarray:
     Ti[:3, :3] = T[:3, :3].T
     Ti[:3, 3] = -T[:3, :3].T @ T[:3, 3]
     return Ti
-
-
-# ---------------------------------------------------------------- collision mesh (pure, cached)
-
-@dataclass(frozen=True)
-class HullSet:
-    """A convex decomposition in mesh units, with the mass properties of the union of hulls."""
-    hulls: tuple[np.ndarray, ...]     # each (V_i, 3) vertices of one convex part, mesh units
-    com: np.ndarray                   # (3,) centre of mass, mesh units (uniform density)
-    axes: np.ndarray                  # (3, 3) principal axes of inertia as columns, det +1
-    inertia: np.ndarray               # (3,) principal moments per unit mass, mesh units^2
-    radius: float                     # max distance of a hull vertex from com, mesh units
-
-    @property
-    def vertices(self) -> np.ndarray:
-        """(V, 3) all hull vertices, mesh units."""
-        return np.concatenate(self.hulls)
-
-    def to_obj(self) -> str:
-        """The hulls as OBJ text, one ``o`` object (faces of its convex hull) per part."""
-        import trimesh
-        lines, base = [], 1
-        for i, v in enumerate(self.hulls):
-            hull = trimesh.convex.convex_hull(v)
-            lines.append(f"o hull_{i}")
-            lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in hull.vertices]
-            lines += [f"f {a + base} {b + base} {c + base}" for a, b, c in hull.faces]
-            base += len(hull.vertices)
-        return "\n".join(lines) + "\n"
-
-
-@functools.lru_cache(maxsize=256)
-def load_hulls(collision_path: str | Path) -> HullSet:
-    """Convex parts of a collision mesh file (STL/OBJ/PLY), split into connected components.
-
-    Degenerate fragments (flat or fewer than 4 points) are dropped; mass properties are those
-    of the union of the parts' convex hulls at uniform density (overlaps counted twice, which
-    VHACD keeps small).
-    """
-    import trimesh
-    path = Path(collision_path)
-    try:
-        mesh = trimesh.load(path, force="mesh")
-    except Exception as e:  # trimesh raises many types for unreadable files
-        raise ObjectSetError(f"cannot read collision mesh {path}: {e}") from None
-    hulls = []
-    for part in mesh.split(only_watertight=False):
-        if len(part.vertices) < 4:
-            continue
-        try:
-            hull = part.convex_hull
-        except Exception:   # qhull fails on coplanar fragments
-            continue
-        if hull.volume > 1e-12 * max(mesh.scale, 1e-9) ** 3:
-            hulls.append(hull)
-    if not hulls:
-        raise ObjectSetError(f"collision mesh {path} has no convex part with a volume")
-    union = trimesh.util.concatenate(hulls)
-    com = np.asarray(union.center_mass, float)
-    inertia_tensor = np.asarray(union.moment_inertia, float) / union.volume   # per unit mass
-    moments, axes = np.linalg.eigh(inertia_tensor)
-    if np.linalg.det(axes) < 0:
-        axes[:, 2] *= -1
-    verts = np.concatenate([h.vertices for h in hulls])
-    return HullSet(hulls=tuple(np.asarray(h.vertices, float) for h in hulls), com=com,
-                   axes=axes, inertia=np.clip(moments, 1e-12, None),
-                   radius=float(np.linalg.norm(verts - com, axis=1).max()))
 
 
 # ---------------------------------------------------------------- URDF visuals (pure)
@@ -177,7 +114,8 @@ def urdf_visuals(urdf_path: str | Path, global_scale: float = 1.0) -> list[UrdfV
         mesh = vis.find("geometry/mesh")
         if mesh is None:
             continue
-        scale = tuple(float(s) * global_scale for s in mesh.get("scale", "1 1 1").split())
+        scale = [float(s) * global_scale for s in mesh.get("scale", "1 1 1").split()]
+        scale = tuple(scale * 3 if len(scale) == 1 else scale)
         T = _origin(vis)
         T[:3, 3] *= global_scale
         rgba = None
@@ -208,7 +146,7 @@ class Bullet:
         self.gui = gui
         self.client = BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
         self._tmp = tempfile.TemporaryDirectory(prefix="rede_bullet_")
-        self._hull_files: dict[Path, Path] = {}
+        self._hull_files: dict[tuple, Path] = {}
         self._T_body_mesh: dict[int, np.ndarray] = {}
         self.time = 0.0
         self.reset()
@@ -266,19 +204,25 @@ class Bullet:
             self._apply_contact(body)
         return body
 
-    def _hull_file(self, collision_path: Path) -> Path:
-        """A multi-part OBJ PyBullet turns into a compound of the convex parts."""
-        key = Path(collision_path).resolve()
+    def hulls(self, spec: ObjectSpec) -> HullSet:
+        """The convex parts (mesh units) this client simulates for ``spec``: its decomposition
+        merged within ``physics.hull_tolerance`` (see :mod:`sim.hulls`), cached on disk."""
+        max_depth = self.physics.hull_tolerance / float(spec.scale)
+        return load_hulls(Path(spec.collision_path), Path(spec.mesh_path), max_depth)
+
+    def _hull_file(self, spec: ObjectSpec) -> Path:
+        """A multi-part OBJ of the hulls, which PyBullet turns into a compound of convex hulls."""
+        key = (Path(spec.collision_path), Path(spec.mesh_path), float(spec.scale))
         if key not in self._hull_files:
             out = Path(self._tmp.name) / f"hulls_{len(self._hull_files)}.obj"
-            out.write_text(load_hulls(key).to_obj())
+            out.write_text(self.hulls(spec).to_obj())
             self._hull_files[key] = out
         return self._hull_files[key]
 
     def mesh_body_frame(self, spec: ObjectSpec) -> np.ndarray:
-        """(4, 4) T_mesh_body: the inertial frame (centre of mass, principal axes) in the
-        mesh frame, metres."""
-        h = load_hulls(Path(spec.collision_path))
+        """(4, 4) T_mesh_body: the body's inertial frame (centre of mass, principal axes of
+        inertia) in the mesh frame, metres."""
+        h = self.hulls(spec)
         T = np.eye(4)
         T[:3, :3] = h.axes
         T[:3, 3] = h.com * spec.scale
@@ -288,15 +232,15 @@ class Bullet:
                       visual: bool | None = None) -> int:
         """Create a rigid body from ``spec`` with its mesh frame at ``T_world_mesh`` (4, 4).
 
-        Collision: the convex parts of ``spec.collision_path`` scaled by ``spec.scale``; mass
+        Collision: the convex parts of :meth:`hulls` scaled by ``spec.scale``; mass
         ``spec.mass`` (0 when ``fixed``) with the inertia of the parts at uniform density.
         ``visual`` (default: only with a GUI) also attaches ``spec.mesh_path`` for display.
         """
         c, s = self.client, float(spec.scale)
-        h = load_hulls(Path(spec.collision_path))
-        T_body_mesh = invert_rigid(self.mesh_body_frame(spec))
+        T_mesh_body = self.mesh_body_frame(spec)
+        T_body_mesh = invert_rigid(T_mesh_body)
         frame_pos, frame_quat = matrix_to_pose(T_body_mesh)
-        col = c.createCollisionShape(pybullet.GEOM_MESH, fileName=str(self._hull_file(spec.collision_path)),
+        col = c.createCollisionShape(pybullet.GEOM_MESH, fileName=str(self._hull_file(spec)),
                                      meshScale=[s, s, s], collisionFramePosition=frame_pos,
                                      collisionFrameOrientation=frame_quat)
         if col < 0:
@@ -305,12 +249,12 @@ class Bullet:
         if visual if visual is not None else self.gui:
             vis = c.createVisualShape(pybullet.GEOM_MESH, fileName=str(spec.mesh_path), meshScale=[s, s, s],
                                       visualFramePosition=frame_pos, visualFrameOrientation=frame_quat)
-        pos, quat = matrix_to_pose(np.asarray(T_world_mesh, float) @ invert_rigid(T_body_mesh))
+        pos, quat = matrix_to_pose(np.asarray(T_world_mesh, float) @ T_mesh_body)
         mass = 0.0 if fixed else float(spec.mass)
         body = c.createMultiBody(baseMass=mass, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
                                  basePosition=pos, baseOrientation=quat)
         if not fixed:
-            c.changeDynamics(body, -1, localInertiaDiagonal=(mass * s * s * h.inertia).tolist())
+            c.changeDynamics(body, -1, localInertiaDiagonal=(mass * s * s * self.hulls(spec).inertia).tolist())
         self._apply_contact(body)
         self._T_body_mesh[body] = T_body_mesh
         return body
