@@ -33,10 +33,13 @@ Choices, documented here once:
   once per crop instead of once per point (identical function, far fewer FLOPs).
 - The global feature is a mean over the points (``AvgPool1d(N)`` in DenseFusion), so ``N``
   may differ between calls.
-- Presets: ``"light"`` (CPU) is a small residual CNN at output stride 8 with a stride-4
-  skip decoder; ``"resnet18"`` is the paper's PSPNet: a dilated ResNet18 (output stride 8),
-  the pyramid pooling module (bins 1, 2, 3, 6) and three x2 upsampling stages back to the
-  crop resolution, written here in ``torch.nn`` (no torchvision, no pretrained weights).
+- Presets: ``"light"`` (CPU, ~0.6 M parameters, ~0.3 GFLOP per object at 128 px and 500
+  points) is a small residual CNN whose stride 4, 8 and 16 features are projected to the
+  embedding and summed at stride 4, with a narrower point branch (fusion 128, global 256,
+  heads 128-64); ``"resnet18"`` (~20 M parameters, DenseFusion's sizes) is the paper's
+  PSPNet: a dilated ResNet18 (output stride 8), the pyramid pooling module (bins 1, 2, 3, 6)
+  and three x2 upsampling stages back to the crop resolution, written here in ``torch.nn``
+  (no torchvision, no pretrained weights).
   DenseFusion ends the PSPNet with a ``LogSoftmax``; here the embedding is a plain conv
   output (the next layer applies a ReLU anyway).
 """
