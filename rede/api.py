@@ -1,0 +1,327 @@
+"""REDE inference: 6D poses from an RGB-D frame and object masks.
+
+Two levels, one code path (training validation, ``rede eval``, the demos and the grasping
+environment all go through :func:`predict_pose`):
+
+- :meth:`PoseEstimator.estimate` - one frame: ``rgb (H, W, 3) uint8``, ``depth (H, W)``
+  metres (0 or NaN = missing), ``K (3, 3)``, ``masks {obj_id: (H, W) bool}`` ->
+  ``{obj_id: (R (3, 3) float64, t (3,) float64 metres, score float)}``.  The objects of the
+  frame are cropped with :func:`rede.data.crop_and_sample` (the training preprocessing) and
+  estimated in one batched forward pass.  Poses map model points (the model frame of the
+  checkpoint's object table, i.e. of the BOP ``models/`` it was trained on) to the camera
+  frame: ``x_cam = R x_model + t``.
+- :meth:`PoseEstimator.estimate_batch` - a batch of preprocessed crops (``rgb``, ``points``,
+  ``choose``, ``obj_id``, as :class:`rede.data.PoseDataset` yields) -> :class:`PoseEstimate`.
+
+**Score.** ``score = exp(-max(0, r - r0) / SCORE_SCALE)`` in (0, 1], where ``r`` is the mean
+distance (metres) from the object's sampled scene points to the nearest model point under the
+final pose (the DOE candidate residual of the returned pose, computed the same way for every
+method) and ``r0`` the part of it that a perfect pose gets from the model cloud's sampling
+alone: the mean nearest-neighbour distance among the object's model points (for
+area-uniform samples the mean distance from a random surface point to the nearest sample).
+``SCORE_SCALE = 5 mm``: an excess residual of 1 mm scores 0.82, 5 mm 0.37, 2 cm 0.02.  It
+measures how well the pose explains the observed depth, not whether the mask is right.
+
+An object that cannot be estimated (obj_id unknown to the checkpoint, fewer valid depth
+pixels in its mask than ``min_valid_points``, a non-finite result) is left out of the result
+with a :func:`warnings.warn`; malformed inputs (shapes, dtypes, K) raise :class:`InputError`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from rede.checkpoint import CheckpointError, load_checkpoint, object_table_from_dict
+from rede.data import DataConfig, crop_and_sample
+from rede.doe import DEFAULT_TEMPERATURE, METHODS, PoseEstimate, candidate_residuals, \
+    estimate_pose
+from rede.keypoints import ObjectTable
+from rede.network import NetworkConfig, REDENet
+from sim.config import ConfigError, from_dict
+from sim.errors import UserError
+
+#: Residual (metres) at which the score is 1/e (see the module docstring).
+SCORE_SCALE = 0.005
+
+
+class InputError(UserError):
+    """An input to :meth:`PoseEstimator.estimate` has the wrong shape, dtype or value."""
+
+
+@dataclass
+class EstimatorSettings:
+    """How poses are computed from the network's votes (see :func:`rede.doe.estimate_pose`)."""
+    method: str = field(default="doe", metadata={
+        "help": "pose solver: DOE solver bank, one SVD over all keypoints, or RANSAC",
+        "choices": METHODS})
+    temperature: float = field(default=DEFAULT_TEMPERATURE, metadata={
+        "help": "softmax temperature of the DOE candidate weights, metres"})
+    doe_keypoints: bool = field(default=True, metadata={
+        "help": "confidence-weighted keypoints (off: plain mean of the votes)"})
+    n_residual_points: Optional[int] = field(default=128, metadata={
+        "help": "scene points scoring the DOE candidates (None: all)"})
+    n_model_points: Optional[int] = field(default=256, metadata={
+        "help": "model points scoring the DOE candidates (None: all)"})
+    ransac_iterations: int = field(default=128, metadata={"help": "RANSAC hypotheses"})
+    ransac_threshold: float = field(default=0.02, metadata={
+        "help": "RANSAC keypoint inlier threshold, metres"})
+    seed: int = field(default=0, metadata={
+        "help": "seed of the point sampling and subsets (results are deterministic)"})
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ConfigError(f"estimator method must be one of {METHODS}, got {self.method!r}")
+        if not self.temperature > 0:
+            raise ConfigError(f"estimator temperature must be > 0 metres, got {self.temperature}")
+
+
+# --------------------------------------------------------------------------- the one code path
+def predict_pose(model: REDENet, rgb: Tensor, points: Tensor, choose: Tensor, obj_index: Tensor,
+                 model_kps: Tensor | None, model_points: Tensor | None,
+                 settings: EstimatorSettings, generator: torch.Generator | None = None
+                 ) -> tuple[dict, PoseEstimate | None]:
+    """Network forward pass, then the pose solver (gradients flow when enabled).
+
+    rgb (B, 3, S, S), points (B, N, 3) metres, choose (B, N), obj_index (B,) network head
+    index, model_kps (B, K, 3), model_points (B, M, 3) model frame metres -> (network outputs
+    dict, :class:`PoseEstimate`); the estimate is None when ``model_kps`` is None (the
+    offset-only warm-up of training).
+    """
+    out = model(rgb, points, choose, obj_index)
+    if model_kps is None:
+        return out, None
+    s = settings
+    est = estimate_pose(points, out["offsets"], out["conf"], model_kps, model_points,
+                        temperature=s.temperature, doe_keypoints=s.doe_keypoints,
+                        method=s.method, n_residual_points=s.n_residual_points,
+                        n_model_points=s.n_model_points, ransac_iterations=s.ransac_iterations,
+                        ransac_threshold=s.ransac_threshold, generator=generator)
+    return out, est
+
+
+def pose_score(R: Tensor, t: Tensor, points: Tensor, model_points: Tensor,
+               baseline: Tensor | float = 0.0, scale: float = SCORE_SCALE) -> Tensor:
+    """``exp(-max(0, residual - baseline) / scale)``: R (B, 3, 3), t (B, 3), points (B, N, 3),
+    model_points (B, M, 3), baseline (B,) or scalar metres -> (B,) in (0, 1]; NaN poses give
+    NaN (see the module docstring)."""
+    res = candidate_residuals(R.unsqueeze(1), t.unsqueeze(1), model_points.to(R.dtype),
+                              points.to(R.dtype))[:, 0]
+    excess = res - torch.as_tensor(baseline, dtype=res.dtype, device=res.device)
+    return torch.exp(-torch.where(excess > 0, excess, torch.zeros_like(excess)) / scale)
+
+
+def sampling_residual(model_points: np.ndarray) -> float:
+    """Mean nearest-neighbour distance among model points (M, 3) -> metres (0 if M < 2): the
+    residual a perfect pose gets from the cloud's sampling alone."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(model_points, np.float64)
+    if len(pts) < 2:
+        return 0.0
+    d, _ = cKDTree(pts).query(pts, k=2)
+    return float(d[:, 1].mean())
+
+
+# --------------------------------------------------------------------------- the estimator
+class PoseEstimator:
+    """A trained REDE network with its object table, preprocessing and solver settings.
+
+    ``model`` a :class:`REDENet` whose heads follow ``objects`` (head ``i`` = the i-th
+    smallest obj_id); ``data_cfg`` the preprocessing it was trained with (crop size, number
+    of points...); ``min_valid_points`` overrides ``data_cfg.min_valid_points`` (at least 3).
+    """
+
+    def __init__(self, model: REDENet, objects: ObjectTable, data_cfg: DataConfig | None = None,
+                 settings: EstimatorSettings | None = None, device: str | torch.device = "cpu",
+                 min_valid_points: int | None = None):
+        if model.cfg.n_objects != len(objects):
+            raise CheckpointError(f"network has {model.cfg.n_objects} object heads but the "
+                                  f"object table holds {len(objects)} objects")
+        self.device = torch.device(device)
+        self.model = model.to(self.device)
+        self.objects = objects
+        self.settings = settings or EstimatorSettings()
+        cfg = data_cfg or DataConfig()
+        if min_valid_points is not None:
+            cfg = dataclasses.replace(cfg, min_valid_points=int(min_valid_points))
+        self.data_cfg = cfg
+        ids = objects.obj_ids
+        M = min(len(objects[i].model_points) for i in ids)
+        self._kps = torch.stack([torch.tensor(np.asarray(objects[i].keypoints)) for i in ids])
+        self._mp = torch.stack([torch.tensor(np.asarray(objects[i].model_points[:M]))
+                                for i in ids])
+        self._kps, self._mp = self._kps.to(self.device), self._mp.to(self.device)
+        self._r0 = torch.tensor([sampling_residual(objects[i].model_points[:M]) for i in ids],
+                                device=self.device)
+        self._index = {i: objects.index_of(i) for i in ids}
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu",
+                        method: str = "doe", min_valid_points: int | None = None,
+                        **settings) -> "PoseEstimator":
+        """Load ``path`` (:func:`rede.checkpoint.load_checkpoint`); ``settings`` are
+        :class:`EstimatorSettings` fields (temperature, doe_keypoints, n_residual_points...)."""
+        state = load_checkpoint(path)
+        try:
+            net_cfg = from_dict(NetworkConfig, state["network"], f"{path}: network")
+            data = (state["config"] or {}).get("data", {}) or {}
+            data_cfg = from_dict(DataConfig, data, f"{path}: config.data")
+            objects = object_table_from_dict(state["objects"])
+            model = REDENet(net_cfg)
+            model.load_state_dict(state["model"])
+        except (ConfigError, KeyError, TypeError, RuntimeError, ValueError) as e:
+            raise CheckpointError(f"checkpoint {path} does not match this code: "
+                                  f"{str(e).splitlines()[0]}") from None
+        est_settings = EstimatorSettings(method=method, **settings)
+        return cls(model, objects, data_cfg, est_settings, device, min_valid_points)
+
+    @property
+    def obj_ids(self) -> list[int]:
+        return self.objects.obj_ids
+
+    # ---------------------------------------------------------------- batches
+    def head_index(self, obj_id: Tensor) -> Tensor:
+        """(B,) obj_ids -> (B,) int64 head indices; InputError for an unknown id."""
+        ids = [int(i) for i in obj_id.reshape(-1).tolist()]
+        unknown = sorted(set(ids) - set(self._index))
+        if unknown:
+            raise InputError(f"objects {unknown} are not in the checkpoint's object table "
+                             f"{self.obj_ids}")
+        return torch.tensor([self._index[i] for i in ids], dtype=torch.long, device=self.device)
+
+    def estimate_batch(self, batch: dict, generator: torch.Generator | None = None
+                       ) -> PoseEstimate:
+        """Poses of a batch of crops (no gradients).
+
+        batch: ``rgb (B, 3, S, S)``, ``points (B, N, 3)``, ``choose (B, N)``, ``obj_id (B,)``
+        (other keys ignored; keypoints and model points come from the checkpoint's table)
+        -> :class:`PoseEstimate` on this estimator's device.  ``generator``: the random
+        subsets of the DOE residuals (default: a new one seeded with ``settings.seed``).
+        """
+        idx = self.head_index(torch.as_tensor(batch["obj_id"]))
+        if generator is None:
+            generator = torch.Generator(self.device).manual_seed(self.settings.seed)
+        was_training = self.model.training
+        self.model.eval()
+        try:
+            with torch.no_grad():
+                _, est = predict_pose(self.model, batch["rgb"].to(self.device),
+                                      batch["points"].to(self.device),
+                                      batch["choose"].to(self.device), idx,
+                                      self._kps[idx], self._mp[idx], self.settings, generator)
+        finally:
+            self.model.train(was_training)
+        return est
+
+    def model_points(self, obj_id: Tensor) -> Tensor:
+        """(B,) obj_ids -> (B, M, 3) model points (model frame, metres) on the device."""
+        return self._mp[self.head_index(torch.as_tensor(obj_id))]
+
+    def score(self, batch: dict, est: PoseEstimate) -> Tensor:
+        """(B,) scores in (0, 1] of ``est`` on ``batch`` (see the module docstring)."""
+        idx = self.head_index(torch.as_tensor(batch["obj_id"]))
+        with torch.no_grad():
+            return pose_score(est.R, est.t, batch["points"].to(self.device), self._mp[idx],
+                              self._r0[idx])
+
+    # ---------------------------------------------------------------- frames
+    def estimate(self, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray,
+                 masks: dict[int, np.ndarray]) -> dict[int, tuple[np.ndarray, np.ndarray, float]]:
+        """Poses of the masked objects of one frame (see the module docstring).
+
+        rgb (H, W, 3) uint8, depth (H, W) float metres (0 / NaN / inf = missing), K (3, 3),
+        masks {obj_id: (H, W) bool} -> {obj_id: (R (3, 3) float64, t (3,) float64 metres,
+        score float)}, camera frame, objects in ``masks`` order.
+        """
+        rgb, depth, K = check_frame(rgb, depth, K)
+        if not isinstance(masks, dict):
+            raise InputError(f"masks must be a dict {{obj_id: (H, W) bool}}, got "
+                             f"{type(masks).__name__}")
+        crops, ids = [], []
+        for obj_id, mask in masks.items():
+            mask = check_mask(mask, depth.shape, obj_id)
+            try:
+                obj_id = int(obj_id)
+            except (TypeError, ValueError):
+                raise InputError(f"obj_id must be an integer, got {obj_id!r}") from None
+            if obj_id not in self._index:
+                warnings.warn(f"object {obj_id} is not in the checkpoint's object table "
+                              f"{self.obj_ids}; skipped", stacklevel=2)
+                continue
+            rng = np.random.default_rng(np.random.SeedSequence([self.settings.seed, obj_id]))
+            crop = crop_and_sample(rgb, depth, mask, K, self.data_cfg, rng)
+            if crop is None:
+                warnings.warn(f"object {obj_id}: fewer than "
+                              f"{max(3, self.data_cfg.min_valid_points)} mask pixels with valid "
+                              f"depth; skipped", stacklevel=2)
+                continue
+            crops.append(crop)
+            ids.append(obj_id)
+        if not crops:
+            return {}
+        batch = {"rgb": torch.from_numpy(np.stack([c["rgb"] for c in crops])),
+                 "points": torch.from_numpy(np.stack([c["points"] for c in crops])),
+                 "choose": torch.from_numpy(np.stack([c["choose"] for c in crops])),
+                 "obj_id": torch.tensor(ids, dtype=torch.long)}
+        est = self.estimate_batch(batch)
+        score = self.score(batch, est)
+        R = est.R.detach().cpu().double().numpy()
+        t = est.t.detach().cpu().double().numpy()
+        score = score.detach().cpu().double().numpy()
+        out = {}
+        for i, obj_id in enumerate(ids):
+            if not (np.isfinite(R[i]).all() and np.isfinite(t[i]).all()
+                    and np.isfinite(score[i])):
+                warnings.warn(f"object {obj_id}: non-finite pose estimate; skipped",
+                              stacklevel=2)
+                continue
+            out[obj_id] = (R[i], t[i], float(score[i]))
+        return out
+
+
+# --------------------------------------------------------------------------- input checks
+def check_frame(rgb, depth, K) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validate one frame -> (rgb uint8 (H, W, 3), depth float32 (H, W) with 0 where missing,
+    K float64 (3, 3)); InputError naming the bad input."""
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise InputError(f"rgb must be (H, W, 3), got shape {rgb.shape}")
+    if rgb.dtype != np.uint8:
+        raise InputError(f"rgb must be uint8 (0-255), got {rgb.dtype}")
+    depth = np.asarray(depth)
+    if depth.shape != rgb.shape[:2]:
+        raise InputError(f"depth must be (H, W) = {rgb.shape[:2]} like rgb, got {depth.shape}")
+    if not np.issubdtype(depth.dtype, np.floating):
+        raise InputError(f"depth must be float metres, got {depth.dtype} (convert raw sensor "
+                         f"units to metres first)")
+    depth = depth.astype(np.float32)
+    depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0.0))
+    K = np.asarray(K, dtype=np.float64) if np.asarray(K).dtype != object else None
+    if K is None or K.shape != (3, 3) or not np.isfinite(K).all():
+        raise InputError(f"K must be a finite (3, 3) intrinsics matrix, got "
+                         f"{None if K is None else K.shape}")
+    if not (K[0, 0] > 0 and K[1, 1] > 0) or not np.allclose(K[2], (0, 0, 1)) \
+            or K[1, 0] != 0:
+        raise InputError(f"K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, "
+                         f"got {K.tolist()}")
+    return rgb, depth, K
+
+
+def check_mask(mask, shape: tuple[int, int], obj_id) -> np.ndarray:
+    """Validate one object mask -> (H, W) bool; InputError naming the object."""
+    m = np.asarray(mask)
+    if m.shape != tuple(shape):
+        raise InputError(f"mask of object {obj_id} must be (H, W) = {tuple(shape)}, got "
+                         f"{m.shape}")
+    if m.dtype == bool:
+        return m
+    if np.issubdtype(m.dtype, np.integer):
+        return m != 0
+    raise InputError(f"mask of object {obj_id} must be bool (or 0/1 integers), got {m.dtype}")

@@ -1,0 +1,177 @@
+"""REDE checkpoints: one ``torch.save`` file of plain tensors, lists and dicts.
+
+A checkpoint holds everything inference needs and everything training needs to resume:
+
+- ``model``: the network's ``state_dict``; ``network``: its resolved :class:`NetworkConfig`
+  as a plain dict (so the architecture can be rebuilt without the training config);
+- ``optimizer``: the optimiser's ``state_dict`` (None for an inference-only file);
+- ``config``: the full stage configuration (``sim.config.to_dict`` of the training config);
+- ``epoch`` (completed epochs), ``step`` (optimiser steps), ``history`` (per-epoch metrics);
+- ``objects``: the object table, per obj_id ``model_points (M, 3)``, ``keypoints (K, 3)``,
+  ``sym_discrete (S, 4, 4)`` float32 tensors in metres (model frame), ``diameter`` float
+  (metres), ``symmetric`` bool and ``sym_continuous`` ``[[axis (3), offset (3) m], ...]``;
+- ``extra``: any further plain values.
+
+No pickled class is stored, so :func:`load_checkpoint` reads it with
+``torch.load(weights_only=True)``: loading a file cannot run code.  Files are written to a
+temporary sibling and renamed, so a crash never leaves a half-written checkpoint behind.
+"""
+from __future__ import annotations
+
+import os
+import uuid
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rede.keypoints import ObjectInfo, ObjectTable
+from sim.errors import UserError
+
+FORMAT = "rede-checkpoint"
+VERSION = 1
+REQUIRED_KEYS = ("format", "version", "model", "network", "config", "objects", "epoch")
+
+
+class CheckpointError(UserError):
+    """A checkpoint file is missing, unreadable or not a REDE checkpoint; names the file."""
+
+
+# --------------------------------------------------------------------------- object table
+def object_table_to_dict(objects: Mapping[int, ObjectInfo]) -> dict[int, dict]:
+    """An :class:`ObjectTable` as plain tensors / lists (see the module docstring)."""
+    out = {}
+    for obj_id in sorted(objects):
+        o = objects[obj_id]
+        out[int(obj_id)] = {
+            "model_points": torch.tensor(np.asarray(o.model_points, np.float32)),
+            "keypoints": torch.tensor(np.asarray(o.keypoints, np.float32)),
+            "diameter": float(o.diameter),
+            "symmetric": bool(o.symmetric),
+            "sym_discrete": torch.tensor(np.asarray(o.sym_discrete, np.float32).reshape(-1, 4, 4)),
+            "sym_continuous": [[[float(a) for a in axis], [float(v) for v in offset]]
+                               for axis, offset in o.sym_continuous],
+        }
+    return out
+
+
+def object_table_from_dict(data: Mapping) -> ObjectTable:
+    """Inverse of :func:`object_table_to_dict` (arrays become read-only float32 numpy)."""
+    infos = {}
+    for obj_id, d in data.items():
+        arrays = {k: np.asarray(torch.as_tensor(d[k]).numpy(), np.float32)
+                  for k in ("model_points", "keypoints", "sym_discrete")}
+        for a in arrays.values():
+            a.flags.writeable = False
+        infos[int(obj_id)] = ObjectInfo(
+            obj_id=int(obj_id), model_points=arrays["model_points"], keypoints=arrays["keypoints"],
+            diameter=float(d["diameter"]), symmetric=bool(d["symmetric"]),
+            sym_discrete=arrays["sym_discrete"].reshape(-1, 4, 4),
+            sym_continuous=tuple((tuple(axis), tuple(offset))
+                                 for axis, offset in d["sym_continuous"]))
+    return ObjectTable(infos)
+
+
+# --------------------------------------------------------------------------- save / load
+def save_checkpoint(path: str | Path, model: torch.nn.Module,
+                    optimizer: torch.optim.Optimizer | None, epoch: int, config: dict,
+                    objects: Mapping[int, ObjectInfo], extra: dict | None = None, *,
+                    step: int = 0, history: list[dict] | None = None) -> Path:
+    """Write a checkpoint atomically (temporary sibling, then rename); returns ``path``.
+
+    ``model`` must carry its resolved ``NetworkConfig`` as ``model.cfg`` (as ``REDENet``
+    does); ``config`` and ``extra`` must be plain (dicts, lists, str, numbers, bools, None,
+    tensors) - anything else makes the file unreadable with ``weights_only=True``, so it is
+    rejected here.
+    """
+    import dataclasses
+
+    path = Path(path)
+    state = {
+        "format": FORMAT, "version": VERSION,
+        "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "network": _plain(dataclasses.asdict(model.cfg)),
+        "optimizer": None if optimizer is None else _to_cpu(optimizer.state_dict()),
+        "config": _plain(config), "epoch": int(epoch), "step": int(step),
+        "history": _plain(list(history or [])),
+        "objects": object_table_to_dict(objects),
+        "extra": _plain(dict(extra or {})),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
+    """Read a checkpoint written by :func:`save_checkpoint` (``torch.load(weights_only=True)``).
+
+    Returns the stored dict (see the module docstring), its ``objects`` entry still plain
+    (turn it into an :class:`ObjectTable` with :func:`object_table_from_dict`).  Raises
+    :class:`CheckpointError` (one line, naming the file) when the file is missing, truncated,
+    corrupted or holds something else.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # truncated zip, random bytes, disallowed pickled class...
+        raise CheckpointError(f"cannot read checkpoint {path}: {_first_line(e)}") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not a REDE checkpoint")
+    missing = [k for k in REQUIRED_KEYS if k not in state]
+    if missing:
+        raise CheckpointError(f"checkpoint {path} lacks {missing}")
+    if int(state["version"]) > VERSION:
+        raise CheckpointError(f"checkpoint {path} has format version {state['version']}; "
+                              f"this code reads up to {VERSION}")
+    if not isinstance(state["objects"], dict) or not state["objects"]:
+        raise CheckpointError(f"checkpoint {path} holds no object table")
+    return state
+
+
+# --------------------------------------------------------------------------- helpers
+def _first_line(e: Exception) -> str:
+    text = str(e).strip().splitlines()
+    return (text[0] if text else type(e).__name__)[:300]
+
+
+def _to_cpu(obj):
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()
+    if isinstance(obj, dict):
+        return {k: _to_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_to_cpu(v) for v in obj)
+    return obj
+
+
+def _plain(obj, where: str = "checkpoint"):
+    """Tuples -> lists, numpy scalars/arrays -> Python / tensors, Paths -> str; reject the rest."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()
+    if isinstance(obj, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(obj))
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, dict):
+        return {k if isinstance(k, (str, int)) else str(k): _plain(v, f"{where}.{k}")
+                for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v, where) for v in obj]
+    if obj is None or isinstance(obj, (str, int, float, bool)):
+        return obj
+    raise TypeError(f"{where}: cannot store a {type(obj).__name__} in a checkpoint "
+                    f"(plain values and tensors only)")

@@ -1,0 +1,119 @@
+"""Evaluation plots: accuracy-threshold curves and accuracy against occlusion (matplotlib, Agg).
+
+The curve data are pure functions (:func:`accuracy_curve`, :func:`occlusion_accuracy`), also
+stored in the JSON report; the ``plot_*`` functions draw them with matplotlib's object API
+(``Figure`` + ``FigureCanvasAgg``: no pyplot state, no GUI backend) and write PNGs atomically.
+"""
+from __future__ import annotations
+
+import io
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+#: Occlusion bins (1 - visib_fract) of the occlusion curve.
+OCCLUSION_BINS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+
+
+def _finite(distances) -> np.ndarray:
+    d = np.asarray(distances, np.float64).ravel().copy()
+    d[~np.isfinite(d)] = np.inf       # failed estimates (NaN) count as wrong
+    return d
+
+
+def accuracy_curve(distances, thresholds) -> np.ndarray:
+    """Percent of ``distances`` (S,) at most each threshold (T,) -> (T,); NaN if S = 0."""
+    d = _finite(distances)
+    th = np.asarray(thresholds, np.float64)
+    if d.size == 0:
+        return np.full(th.shape, np.nan)
+    return (d[None, :] <= th[:, None]).mean(1) * 100.0
+
+
+def occlusion_accuracy(occlusion, correct, bins=OCCLUSION_BINS) -> dict:
+    """Accuracy per occlusion bin.
+
+    occlusion (S,) in [0, 1] (``1 - visib_fract``), correct (S,) bool, bins (E,) edges ->
+    {"edges" (E,), "centers" (E-1,), "accuracy" (E-1,) percent (NaN for an empty bin),
+    "count" (E-1,)} as lists.  The last bin includes its upper edge.
+    """
+    occ = np.asarray(occlusion, np.float64).ravel()
+    ok = np.asarray(correct, bool).ravel()
+    edges = np.asarray(bins, np.float64)
+    which = np.clip(np.digitize(occ, edges[1:-1], right=False), 0, len(edges) - 2)
+    count = np.bincount(which, minlength=len(edges) - 1)
+    hits = np.bincount(which, weights=ok.astype(np.float64), minlength=len(edges) - 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        acc = np.where(count > 0, hits / np.maximum(count, 1) * 100.0, np.nan)
+    return {"edges": edges.tolist(), "centers": ((edges[1:] + edges[:-1]) / 2).tolist(),
+            "accuracy": acc.tolist(), "count": count.astype(int).tolist()}
+
+
+def _save(fig, path: Path) -> Path:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from datagen.bop import atomic_write_bytes
+
+    FigureCanvasAgg(fig)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, buf.getvalue())
+    return path
+
+
+def plot_accuracy_curves(curves: Mapping[str, Mapping[str, np.ndarray]], path: Path,
+                         max_threshold: float = 0.1) -> Path:
+    """One panel per metric (e.g. "ADD-S", "ADD(-S)"), one line per label (object, "all").
+
+    curves: {metric: {label: distances (S,) metres}}; the label "all" is drawn bold.
+    Accuracy (percent) against the threshold, 0 to ``max_threshold`` metres (axis in cm).
+    """
+    from matplotlib.figure import Figure
+
+    th = np.linspace(0.0, max_threshold, 201)
+    fig = Figure(figsize=(5.0 * len(curves), 4.0))
+    for k, (metric, per_label) in enumerate(curves.items()):
+        ax = fig.add_subplot(1, len(curves), k + 1)
+        for label, d in per_label.items():
+            bold = label == "all"
+            ax.plot(th * 100.0, accuracy_curve(d, th), lw=2.5 if bold else 1.0,
+                    color="k" if bold else None, label=label, alpha=1.0 if bold else 0.8)
+        ax.set_xlabel(f"{metric} threshold (cm)")
+        ax.set_ylabel("accuracy (%)")
+        ax.set_xlim(0, max_threshold * 100.0)
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+        ax.set_title(f"{metric} accuracy-threshold curve")
+        if len(per_label) <= 12:
+            ax.legend(fontsize=7, loc="lower right")
+    return _save(fig, path)
+
+
+def plot_occlusion(curves: Mapping[str, dict], path: Path) -> Path:
+    """Accuracy against occlusion, one line per criterion.
+
+    curves: {criterion label: :func:`occlusion_accuracy` dict}; bins without samples are gaps,
+    and each bin's sample count is printed under the first line.
+    """
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.0, 4.0))
+    ax = fig.add_subplot(1, 1, 1)
+    for k, (label, c) in enumerate(curves.items()):
+        x = np.asarray(c["centers"]) * 100.0
+        y = np.asarray(c["accuracy"], np.float64)
+        ax.plot(x, y, marker="o", label=label)
+        if k == 0:
+            for xi, n in zip(x, c["count"]):
+                ax.annotate(str(n), (xi, 2), ha="center", fontsize=7, color="0.4")
+    ax.set_xlabel("occlusion, 1 - visib_fract (%)")
+    ax.set_ylabel("accuracy (%)")
+    ax.set_xlim(0, 100)
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("accuracy against occlusion (samples per bin at the bottom)")
+    return _save(fig, path)

@@ -1,0 +1,528 @@
+"""``rede train``: train the REDE estimator on a split of a BOP data set.
+
+One step: the network predicts per-point keypoint offsets and confidences
+(:class:`rede.network.REDENet`), the DOE turns them into a pose (:func:`rede.api.predict_pose`,
+the inference code path, with random point subsets for speed), and :func:`rede.loss.rede_loss`
+combines the offset loss with the pose loss.  As in the paper the pose loss is switched on
+only from epoch ``pose_loss_start_epoch`` (0-based), once the offsets are reasonable.
+
+Validation (each epoch, at most ``val_max_samples`` samples): a separate split
+(``--val-split``) or a held-out fraction of the *scenes* of the training split
+(``--val-fraction``; frames of one scene are never on both sides).  Metrics from
+:mod:`rede.metrics`: ADD-S AUC, ADD(-S) AUC, ADD-S < 2 cm, ADD(-S) < 0.1 d, mean over objects.
+
+Run folder ``RUN``: ``config.yaml`` (the full configuration), ``log.csv`` (one ``step`` row
+every ``log_every`` steps, one ``epoch`` row per epoch with the validation metrics),
+``last.pt`` after every epoch and ``best.pt`` at the best validation ADD(-S) AUC
+(:mod:`rede.checkpoint`, written atomically), TensorBoard events under ``tb/`` when
+``tensorboard`` is on and the package is installed.
+
+Determinism and resuming: every random choice is derived from ``(seed, epoch)`` - the model
+initialisation from ``seed``, each epoch's shuffling, DOE subsets and torch RNG (dropout)
+from ``(seed, epoch)``, the samples from :class:`rede.data.PoseDataset`'s per-item seeds.
+``--resume`` restores the model, optimiser, epoch, step and metrics history from
+``RUN/last.pt`` and continues with the next epoch, so on the CPU an interrupted run ends
+with the same weights as an uninterrupted one.  The configuration must be the stored one;
+only ``epochs``, ``num_workers``, ``device``, ``log_every`` and ``tensorboard`` may change.
+
+This module imports torch lazily: ``add_arguments`` (the ``rede`` CLI) stays cheap.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import importlib
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+from sim.config import ConfigError, add_config_arguments, build_config, from_dict, to_dict
+from sim.errors import UserError
+
+LR_SCHEDULES = ("cosine", "step", "constant")
+#: Fields that may differ between a run and its ``--resume``.
+RESUMABLE_CHANGES = ("epochs", "num_workers", "device", "log_every", "tensorboard")
+LOG_FIELDS = ("epoch", "step", "kind", "lr", "loss", "offset", "pose", "trans", "rot",
+              "skipped", "val_adds_auc", "val_add_s_auc", "val_adds_below_2cm",
+              "val_add_s_below_01d", "val_count", "seconds")
+VAL_KEYS = ("adds_auc", "add_s_auc", "adds_below_2cm", "add_s_below_01d")
+
+
+def _section(module: str, name: str):
+    """The config class ``module.name``, imported on demand.
+
+    The nested sections of :class:`TrainConfig` (loss, network, data) live in modules that
+    import torch; their annotations call this, so they are resolved (by
+    ``typing.get_type_hints``) only when a configuration is built, never by the CLI parser.
+    """
+    return getattr(importlib.import_module(module), name)
+
+
+def _factory(module: str, name: str) -> Callable:
+    return lambda: _section(module, name)()
+
+
+@dataclass
+class TrainOptions:
+    """The scalar options of the train stage (the ``rede train`` flags)."""
+    epochs: int = field(default=30, metadata={"help": "training epochs"})
+    batch_size: int = field(default=16, metadata={"help": "samples per step"})
+    lr: float = field(default=1e-3, metadata={"help": "Adam learning rate"})
+    weight_decay: float = field(default=0.0, metadata={"help": "Adam weight decay"})
+    lr_schedule: str = field(default="cosine", metadata={
+        "help": "learning-rate schedule over epochs", "choices": LR_SCHEDULES})
+    lr_min: float = field(default=1e-5, metadata={"help": "final learning rate (cosine)"})
+    lr_step_epochs: int = field(default=10, metadata={"help": "epochs per step (step)"})
+    lr_gamma: float = field(default=0.3, metadata={"help": "factor per step (step)"})
+    grad_clip: Optional[float] = field(default=10.0, metadata={
+        "help": "clip the gradient norm to this (None: no clipping)"})
+    num_workers: int = field(default=2, metadata={"help": "data-loader worker processes"})
+    seed: int = field(default=0, metadata={"help": "seed of everything random"})
+    val_split: Optional[str] = field(default=None, metadata={
+        "help": "validation split of the same data set (default: hold out scenes)"})
+    val_fraction: float = field(default=0.1, metadata={
+        "help": "fraction of the training split's scenes held out for validation "
+                "when no --val-split is given (0: no validation)"})
+    val_max_samples: int = field(default=200, metadata={
+        "help": "validate on at most this many (evenly spread) samples"})
+    temperature: float = field(default=0.002, metadata={
+        "help": "DOE softmax temperature, metres"})
+    n_residual_points: Optional[int] = field(default=128, metadata={
+        "help": "scene points scoring the DOE candidates (None: all)"})
+    n_residual_model_points: Optional[int] = field(default=256, metadata={
+        "help": "model points scoring the DOE candidates (None: all)"})
+    pose_loss_start_epoch: int = field(default=5, metadata={
+        "help": "first epoch (0-based) with the DOE pose loss; before it offsets only"})
+    device: str = field(default="auto", metadata={"help": "cpu, cuda or auto"})
+    max_steps_per_epoch: Optional[int] = field(default=None, metadata={
+        "help": "stop each epoch after this many steps (None: whole split)"})
+    log_every: int = field(default=10, metadata={"help": "log.csv row every N steps"})
+    tensorboard: bool = field(default=False, metadata={
+        "help": "also write TensorBoard events (when tensorboard is installed)"})
+
+    def __post_init__(self):
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"lr_schedule must be one of {LR_SCHEDULES}, "
+                              f"got {self.lr_schedule!r}")
+        for name in ("epochs", "batch_size", "log_every", "val_max_samples", "lr_step_epochs"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ConfigError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if not self.lr > 0 or not self.temperature > 0:
+            raise ConfigError("lr and temperature must be > 0")
+        if self.num_workers < 0 or self.pose_loss_start_epoch < 0:
+            raise ConfigError("num_workers and pose_loss_start_epoch must be >= 0")
+        if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
+            raise ConfigError(f"device must be auto, cpu or cuda[:N], got {self.device!r}")
+
+
+@dataclass
+class TrainConfig(TrainOptions):
+    """The whole train stage: :class:`TrainOptions` plus the loss, network and data sections
+    (YAML mappings ``loss:``, ``network:``, ``data:``).  ``network.n_objects`` and
+    ``network.num_keypoints`` are set from the data set's object table."""
+    loss: _section("rede.loss", "LossConfig") = field(  # noqa: F821 - resolved lazily
+        default_factory=_factory("rede.loss", "LossConfig"))
+    network: _section("rede.network", "NetworkConfig") = field(
+        default_factory=_factory("rede.network", "NetworkConfig"))
+    data: _section("rede.data", "DataConfig") = field(
+        default_factory=_factory("rede.data", "DataConfig"))
+
+
+def learning_rate(cfg: TrainOptions, epoch: int) -> float:
+    """The learning rate of 0-based ``epoch``: cosine from ``lr`` to ``lr_min`` over
+    ``epochs``, ``lr * lr_gamma ** (epoch // lr_step_epochs)``, or constant."""
+    if cfg.lr_schedule == "cosine":
+        frac = epoch / max(1, cfg.epochs - 1) if cfg.epochs > 1 else 0.0
+        return cfg.lr_min + (cfg.lr - cfg.lr_min) * 0.5 * (1.0 + math.cos(math.pi * frac))
+    if cfg.lr_schedule == "step":
+        return cfg.lr * cfg.lr_gamma ** (epoch // cfg.lr_step_epochs)
+    return cfg.lr
+
+
+def epoch_seed(seed: int, epoch: int, stream: int = 0) -> int:
+    """A 63-bit seed for ``(seed, epoch, stream)`` (stream 0: shuffling, 1: DOE, 2: torch)."""
+    import numpy as np
+
+    return int(np.random.SeedSequence([seed, epoch, stream]).generate_state(1, np.uint64)[0]
+               >> np.uint64(1))
+
+
+# --------------------------------------------------------------------------- data
+class SceneSubset:
+    """The instances of a :class:`rede.data.BOPFrameSource` that belong to some scenes
+    (a frame source itself: ``__len__``, ``obj_id(i)``, ``load(i)``, ``refs``)."""
+
+    def __init__(self, source, scene_ids):
+        import numpy as np
+
+        self.source = source
+        keep = np.isin(source.refs[:, 0], np.asarray(sorted(scene_ids), np.int64))
+        self.indices = np.flatnonzero(keep)
+        self.refs = source.refs[self.indices]
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def obj_id(self, i: int) -> int:
+        return self.source.obj_id(int(self.indices[i]))
+
+    def load(self, i: int):
+        return self.source.load(int(self.indices[i]))
+
+
+def split_scenes(scene_ids, fraction: float, seed: int) -> tuple[list[int], list[int]]:
+    """Hold out ``round(fraction * n)`` (at least 1) of ``n`` scenes, drawn with ``seed``
+    -> (train scene ids, validation scene ids), both sorted."""
+    import numpy as np
+
+    ids = sorted(int(s) for s in scene_ids)
+    if fraction <= 0:
+        return ids, []
+    if len(ids) < 2:
+        raise ConfigError(f"val_fraction {fraction} needs at least 2 scenes to hold one out, "
+                          f"the split has {len(ids)}; give --val-split or --val-fraction 0")
+    n_val = min(len(ids) - 1, max(1, int(round(fraction * len(ids)))))
+    perm = np.random.default_rng(np.random.SeedSequence([seed, 12345])).permutation(len(ids))
+    val = sorted(ids[i] for i in perm[:n_val])
+    return [s for s in ids if s not in set(val)], val
+
+
+def build_datasets(cfg: TrainConfig, data_root: Path, split: str):
+    """-> (object table, train PoseDataset, validation PoseDataset or None, description)."""
+    from rede.data import BOPFrameSource, PoseDataset
+    from rede.keypoints import load_object_table
+
+    d = cfg.data
+    objects = load_object_table(data_root, d.obj_ids, d.n_model_points, d.n_fps_keypoints)
+    source = BOPFrameSource(data_root, split, d.min_visib_fract, d.min_valid_points, d.obj_ids)
+    val_source, desc = None, "no validation"
+    if cfg.val_split:
+        val_source = BOPFrameSource(data_root, cfg.val_split, d.min_visib_fract,
+                                    d.min_valid_points, d.obj_ids)
+        desc = f"validation split {cfg.val_split!r}"
+    elif cfg.val_fraction > 0:
+        scenes = sorted(set(int(s) for s in source.refs[:, 0]))
+        train_ids, val_ids = split_scenes(scenes, cfg.val_fraction, cfg.seed)
+        source, val_source = SceneSubset(source, train_ids), SceneSubset(source, val_ids)
+        desc = f"validation scenes {val_ids} of {split!r}"
+    name = str(Path(data_root) / split)
+    train_ds = PoseDataset(source, objects, d, train=True, seed=cfg.seed, name=name)
+    val_ds = None if val_source is None else PoseDataset(
+        val_source, objects, d, train=False, seed=cfg.seed, name=f"{name} (validation)")
+    return objects, train_ds, val_ds, desc
+
+
+def symmetry_tables(objects, device):
+    """Per head index: (n_obj, S, 4, 4) model -> model transforms (identity first, then the
+    discrete symmetries, identity-padded) and (n_obj, S) bool mask; (None, None) when no
+    object has a discrete symmetry."""
+    import torch
+
+    syms = [objects[i].sym_discrete for i in objects.obj_ids]
+    S = 1 + max(len(s) for s in syms)
+    if S == 1:
+        return None, None
+    T = torch.eye(4).repeat(len(syms), S, 1, 1)
+    mask = torch.zeros(len(syms), S, dtype=torch.bool)
+    mask[:, 0] = True
+    for k, s in enumerate(syms):
+        if len(s):
+            T[k, 1:1 + len(s)] = torch.as_tensor(s, dtype=torch.float32)
+            mask[k, 1:1 + len(s)] = True
+    return T.to(device), mask.to(device)
+
+
+# --------------------------------------------------------------------------- logging
+class RunLog:
+    """``RUN/log.csv`` (append, flushed per row) and optional TensorBoard events."""
+
+    def __init__(self, path: Path, keep_before_epoch: int | None, tensorboard: bool):
+        self.path = Path(path)
+        rows = []
+        if keep_before_epoch is not None and self.path.is_file():
+            with open(self.path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(r["epoch"]) < keep_before_epoch]
+        from datagen.bop import atomic_write_bytes
+        import io
+
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, LOG_FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+        atomic_write_bytes(self.path, buf.getvalue().encode())
+        self._file = open(self.path, "a", newline="")
+        self._csv = csv.DictWriter(self._file, LOG_FIELDS)
+        self.tb = None
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+                self.tb = SummaryWriter(str(self.path.parent / "tb"))
+            except ImportError:
+                pass
+
+    def write(self, row: dict) -> None:
+        self._csv.writerow({k: _fmt(row.get(k)) for k in LOG_FIELDS})
+        self._file.flush()
+        if self.tb is not None:
+            for k in LOG_FIELDS[3:]:
+                v = row.get(k)
+                if isinstance(v, (int, float)) and v is not None and math.isfinite(v):
+                    self.tb.add_scalar(f"{row['kind']}/{k}", v, int(row["step"]))
+
+    def close(self) -> None:
+        self._file.close()
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _fmt(v):
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return v
+
+
+# --------------------------------------------------------------------------- training
+def resolve_device(name: str):
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device {name!r} asked for, but CUDA is not available")
+    return torch.device(name)
+
+
+def check_resume_config(cfg: TrainConfig, stored: dict, path: Path) -> None:
+    """ConfigError naming the fields where ``cfg`` differs from a checkpoint's config."""
+    now = to_dict(cfg)
+    diff = sorted(k for k in set(now) | set(stored)
+                  if k not in RESUMABLE_CHANGES and now.get(k) != stored.get(k))
+    if diff:
+        raise ConfigError(f"--resume: the configuration differs from {path} in {diff}; "
+                          f"resume with the stored one (only {list(RESUMABLE_CHANGES)} "
+                          f"may change) or train into another folder")
+
+
+def validate(estimator, val_ds, max_samples: int, batch_size: int, num_workers: int,
+             progress: bool) -> dict:
+    """Mean-over-objects validation metrics {adds_auc, add_s_auc, adds_below_2cm,
+    add_s_below_01d, count} on at most ``max_samples`` evenly spread samples."""
+    from rede.evaluate import evenly_spaced, run_estimator, summarize
+
+    samples = run_estimator(estimator, val_ds, evenly_spaced(len(val_ds), max_samples),
+                            batch_size, num_workers, progress, desc="validate")
+    mean = summarize(samples)["mean"]
+    return {**{k: float(mean[k]) for k in VAL_KEYS}, "count": int(mean["count"])}
+
+
+def train(cfg: TrainConfig, data_root: str | Path, split: str, out_dir: str | Path,
+          progress: bool = True, resume: bool = False,
+          on_epoch_end: Callable[[int, dict], None] | None = None) -> dict:
+    """Train REDE on ``split`` of the BOP data set ``data_root`` into run folder ``out_dir``.
+
+    ``resume``: continue from ``out_dir/last.pt`` (from scratch when there is none); without
+    it an existing ``last.pt`` is an error.  ``on_epoch_end(epoch, row)`` is called after each
+    epoch's checkpoint is written.  Returns {"history": [per-epoch rows], "last": Path,
+    "best": Path or None, "best_metric": float or None, "step": int, "epochs_run": int}.
+    """
+    import numpy as np
+    import torch
+    import yaml
+    from torch.utils.data import DataLoader
+    from tqdm import tqdm
+
+    from rede.api import EstimatorSettings, PoseEstimator, predict_pose
+    from rede.checkpoint import load_checkpoint, save_checkpoint
+    from rede.data import worker_init_fn
+    from rede.loss import rede_loss
+    from rede.network import REDENet
+    from datagen.bop import atomic_write_bytes
+
+    data_root, out_dir = Path(data_root), Path(out_dir)
+    last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
+    state = None
+    if resume and last_path.is_file():
+        state = load_checkpoint(last_path)
+    elif last_path.exists() and not resume:
+        raise UserError(f"{last_path} exists: pass --resume to continue that run, or choose "
+                        f"another --out")
+    device = resolve_device(cfg.device)
+
+    objects, train_ds, val_ds, val_desc = build_datasets(cfg, data_root, split)
+    K = cfg.data.n_fps_keypoints + 1
+    cfg = dataclasses.replace(cfg, network=dataclasses.replace(
+        cfg.network, n_objects=len(objects), num_keypoints=K))
+    if state is not None:
+        check_resume_config(cfg, state["config"], last_path)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out_dir / "config.yaml",
+                       yaml.safe_dump(to_dict(cfg), sort_keys=False).encode())
+
+    torch.manual_seed(cfg.seed)
+    model = REDENet(cfg.network).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start_epoch, step, history = 0, 0, []
+    if state is not None:
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        start_epoch, step, history = int(state["epoch"]), int(state["step"]), state["history"]
+    val_hist = [h["val_add_s_auc"] for h in history if h.get("val_add_s_auc") is not None]
+    best_metric = max(val_hist) if val_hist else None
+
+    settings = EstimatorSettings(method="doe", temperature=cfg.temperature,
+                                 n_residual_points=cfg.n_residual_points,
+                                 n_model_points=cfg.n_residual_model_points, seed=cfg.seed)
+    estimator = PoseEstimator(model, objects, cfg.data, settings, device)
+    sym_T, sym_mask = symmetry_tables(objects, device)
+    log = RunLog(out_dir / "log.csv", start_epoch if state is not None else 0, cfg.tensorboard)
+    if progress:
+        print(f"training on {len(train_ds)} samples of {data_root / split}, {val_desc} "
+              f"({0 if val_ds is None else len(val_ds)} samples), {len(objects)} objects, "
+              f"device {device}, epochs {start_epoch + 1}..{cfg.epochs}")
+    config_dict = to_dict(cfg)
+    try:
+        for epoch in range(start_epoch, cfg.epochs):
+            t0 = time.perf_counter()
+            torch.manual_seed(epoch_seed(cfg.seed, epoch, 2))
+            train_ds.set_epoch(epoch)
+            lr = learning_rate(cfg, epoch)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            use_pose = cfg.loss.use_pose_loss and epoch >= cfg.pose_loss_start_epoch
+            loss_cfg = dataclasses.replace(cfg.loss, use_pose_loss=use_pose)
+            loader = DataLoader(
+                train_ds, batch_size=cfg.batch_size, shuffle=True,
+                generator=torch.Generator().manual_seed(epoch_seed(cfg.seed, epoch, 0)),
+                num_workers=cfg.num_workers, worker_init_fn=worker_init_fn,
+                drop_last=len(train_ds) > cfg.batch_size, persistent_workers=False)
+            doe_gen = torch.Generator(device).manual_seed(epoch_seed(cfg.seed, epoch, 1))
+            n_steps = len(loader) if cfg.max_steps_per_epoch is None else \
+                min(len(loader), cfg.max_steps_per_epoch)
+            sums = {k: 0.0 for k in ("loss", "offset", "pose", "trans", "rot")}
+            window = {k: 0.0 for k in sums}
+            done = skipped = in_window = 0
+            model.train()
+            bar = tqdm(total=n_steps, desc=f"epoch {epoch + 1}/{cfg.epochs}",
+                       disable=not progress, leave=False)
+            for i, batch in enumerate(loader):
+                if i >= n_steps:
+                    break
+                b = {k: v.to(device) for k, v in batch.items()}
+                out, est = predict_pose(model, b["rgb"], b["points"], b["choose"],
+                                        b["obj_index"], b["keypoints"] if use_pose else None,
+                                        b["model_points"], settings, doe_gen)
+                T = None if sym_T is None else sym_T[b["obj_index"]]
+                M = None if sym_mask is None else sym_mask[b["obj_index"]]
+                losses = rede_loss(out["offsets"], b["kp_targets"],
+                                   None if est is None else est.R,
+                                   None if est is None else est.t, b["R"], b["t"],
+                                   b["symmetric"], b["model_points"], loss_cfg, T, M)
+                optimizer.zero_grad(set_to_none=True)
+                if not torch.isfinite(losses["total"].detach()):
+                    skipped += 1
+                    bar.update(1)
+                    continue
+                losses["total"].backward()
+                if cfg.grad_clip is not None:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+                optimizer.step()
+                step += 1
+                done += 1
+                in_window += 1
+                vals = {"loss": losses["total"].item(),
+                        **{k: losses[k].item() for k in ("offset", "pose", "trans", "rot")}}
+                for k, v in vals.items():
+                    sums[k] += v
+                    window[k] += v
+                bar.update(1)
+                bar.set_postfix(loss=f"{sums['loss'] / done:.4f}")
+                if in_window == cfg.log_every:
+                    log.write({"epoch": epoch, "step": step, "kind": "step", "lr": lr,
+                               "skipped": skipped,
+                               **{k: v / in_window for k, v in window.items()}})
+                    window = {k: 0.0 for k in sums}
+                    in_window = 0
+            bar.close()
+            row = {"epoch": epoch, "step": step, "kind": "epoch", "lr": lr, "skipped": skipped,
+                   **{k: (v / done if done else float("nan")) for k, v in sums.items()}}
+            if val_ds is not None:
+                val = validate(estimator, val_ds, cfg.val_max_samples, cfg.batch_size,
+                               cfg.num_workers, False)
+                row.update({f"val_{k}": val[k] for k in VAL_KEYS}, val_count=val["count"])
+            row["seconds"] = time.perf_counter() - t0
+            log.write(row)
+            history.append(row)
+            save_checkpoint(last_path, model, optimizer, epoch + 1, config_dict, objects,
+                            step=step, history=history)
+            metric = row.get("val_add_s_auc")
+            if metric is not None and (best_metric is None or metric > best_metric):
+                best_metric = metric
+                save_checkpoint(best_path, model, None, epoch + 1, config_dict, objects,
+                                {"best_metric": "val_add_s_auc"}, step=step, history=history)
+            if progress:
+                msg = f"epoch {epoch + 1}/{cfg.epochs}: loss {row['loss']:.4f} lr {lr:.2e}"
+                if metric is not None:
+                    msg += (f", val ADD-S AUC {row['val_adds_auc']:.1f} ADD(-S) AUC "
+                            f"{metric:.1f} ADD-S<2cm {row['val_adds_below_2cm']:.1f}")
+                print(msg + (f", {skipped} non-finite steps skipped" if skipped else ""))
+            if on_epoch_end is not None:
+                on_epoch_end(epoch, row)
+    finally:
+        log.close()
+    return {"history": history, "last": last_path,
+            "best": best_path if best_path.is_file() else None, "best_metric": best_metric,
+            "step": step, "epochs_run": cfg.epochs - start_epoch}
+
+
+# --------------------------------------------------------------------------- CLI
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", dest="data_root", type=Path, required=True,
+                   help="BOP data set folder (with models/ and the split)")
+    p.add_argument("--split", default="train", help="training split (default: train)")
+    p.add_argument("--out", type=Path, required=True, help="run folder (checkpoints, log)")
+    p.add_argument("--config", type=Path, help="YAML file: TrainConfig keys, with nested "
+                                               "sections loss/network/data")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from OUT/last.pt (with its stored configuration)")
+    p.add_argument("--preset", choices=("light", "resnet18"), help="network.preset")
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    add_config_arguments(p, TrainOptions)
+
+
+def config_from_args(args) -> TrainConfig:
+    """Defaults < stored config (``--resume`` without ``--config``) < YAML < command line."""
+    from rede.checkpoint import load_checkpoint
+
+    last = Path(args.out) / "last.pt"
+    if args.resume and args.config is None and last.is_file():
+        base = from_dict(TrainConfig, load_checkpoint(last)["config"], str(last))
+        overrides = {k: v for k, v in vars(args).items()
+                     if k in {f.name for f in dataclasses.fields(TrainOptions)} and v is not None}
+        cfg = dataclasses.replace(base, **overrides)
+    else:
+        cfg = build_config(TrainConfig, args, args.config)
+    if args.preset is not None:
+        cfg = dataclasses.replace(cfg, network=dataclasses.replace(cfg.network,
+                                                                   preset=args.preset))
+    return cfg
+
+
+def run(args) -> int:
+    import torch
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    cfg = config_from_args(args)
+    result = train(cfg, args.data_root, args.split, args.out, progress=not args.quiet,
+                   resume=args.resume)
+    print(f"wrote {result['last']}" + (f" and {result['best']} (val ADD(-S) AUC "
+                                       f"{result['best_metric']:.2f})" if result["best"] else ""))
+    return 0

@@ -1,0 +1,192 @@
+"""PoseEstimator: one batched pass per frame, skipped objects, input validation."""
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+import fixtures_bop
+import fixtures_rede
+from datagen import bop
+from rede import metrics
+from rede.api import EstimatorSettings, InputError, PoseEstimator
+from rede.checkpoint import CheckpointError
+from sim.config import ConfigError
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    return fixtures_rede.build(tmp_path_factory.mktemp("bop"))
+
+
+@pytest.fixture(scope="module")
+def ckpt(root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    fixtures_rede.train_tiny(root, out)
+    return out / "last.pt"
+
+
+@pytest.fixture(scope="module")
+def estimator(ckpt):
+    return PoseEstimator.from_checkpoint(ckpt)
+
+
+def load_frame(root, scene_id=0, im_id=0):
+    sdir = bop.scene_dir(root, fixtures_rede.SPLIT, scene_id)
+    scene = bop.load_scene(root, fixtures_rede.SPLIT, scene_id)
+    anns = scene["gt"][im_id]
+    rgb = bop.load_rgb(bop.image_path(sdir, "rgb", im_id))
+    depth = bop.load_depth(bop.image_path(sdir, "depth", im_id),
+                           scene["camera"][im_id]["depth_scale"])
+    masks = {a.obj_id: bop.load_mask(bop.image_path(sdir, "mask_visib", im_id, g))
+             for g, a in enumerate(anns)}
+    poses = {a.obj_id: a.T_cam_model for a in anns}
+    return rgb, depth, scene["camera"][im_id]["K"], masks, poses
+
+
+def test_poses_for_valid_masks_in_one_forward_pass(root, estimator):
+    rgb, depth, K, masks, poses = load_frame(root)       # box and cylinder side by side
+    calls = []
+    hook = estimator.model.register_forward_hook(lambda m, i, o: calls.append(i[0].shape[0]))
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            out = estimator.estimate(rgb, depth, K, masks)
+    finally:
+        hook.remove()
+    assert calls == [2]                                   # both objects, one batch
+    assert list(out) == list(masks)
+    for obj_id, (R, t, score) in out.items():
+        assert R.shape == (3, 3) and t.shape == (3,) and R.dtype == t.dtype == np.float64
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-5)
+        assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-5)
+        assert 0.0 < score <= 1.0
+        T = poses[obj_id]
+        pts = np.array(estimator.objects[obj_id].model_points)
+        err = metrics.adds(R, t, T[:3, :3], T[:3, 3], pts)
+        assert err < 0.02, (obj_id, err)                  # the tiny net fits its training set
+    # deterministic
+    again = estimator.estimate(rgb, depth, K, masks)
+    for obj_id in out:
+        np.testing.assert_array_equal(out[obj_id][0], again[obj_id][0])
+
+
+def test_score_prefers_the_right_pose(root, estimator):
+    rgb, depth, K, masks, poses = load_frame(root)
+    from rede.data import crop_and_sample
+    crop = crop_and_sample(rgb, depth, masks[fixtures_bop.BOX_ID], K, estimator.data_cfg)
+    batch = {"points": torch.from_numpy(crop["points"])[None],
+             "obj_id": torch.tensor([fixtures_bop.BOX_ID])}
+    T = torch.tensor(poses[fixtures_bop.BOX_ID], dtype=torch.float32)
+
+    class Est:
+        R, t = T[None, :3, :3], T[None, :3, 3]
+
+    class Off:
+        R, t = T[None, :3, :3], T[None, :3, 3] + torch.tensor([0.0, 0.02, 0.0])
+
+    good, bad = float(estimator.score(batch, Est)), float(estimator.score(batch, Off))
+    assert good > 0.7 and bad < good
+
+
+def test_unusable_objects_are_skipped_with_a_warning(root, estimator):
+    rgb, depth, K, masks, _ = load_frame(root)
+    box, cyl = fixtures_bop.BOX_ID, fixtures_bop.CYL_ID
+    H, W = depth.shape
+    no_depth = depth.copy()
+    no_depth[masks[cyl]] = 0.0
+    nan_depth = depth.copy()
+    nan_depth[masks[cyl]] = np.nan
+    cases = {
+        "empty mask": (depth, {box: masks[box], cyl: np.zeros((H, W), bool)}),
+        "no valid depth": (no_depth, {box: masks[box], cyl: masks[cyl]}),
+        "NaN depth": (nan_depth, {box: masks[box], cyl: masks[cyl]}),
+        "unknown object": (depth, {box: masks[box], 99: masks[cyl]}),
+    }
+    for name, (d, m) in cases.items():
+        with pytest.warns(UserWarning, match="skipped"):
+            out = estimator.estimate(rgb, d, K, m)
+        assert list(out) == [box], name
+        R, t, s = out[box]
+        assert np.isfinite(R).all() and np.isfinite(t).all() and np.isfinite(s), name
+    # fewer than 3 points is never enough, whatever min_valid_points says
+    lenient = PoseEstimator(estimator.model, estimator.objects, estimator.data_cfg,
+                            min_valid_points=1)
+    two = np.zeros((H, W), bool)
+    ys, xs = np.nonzero(masks[cyl])
+    two[ys[:2], xs[:2]] = True
+    with pytest.warns(UserWarning, match="fewer than 3"):
+        assert lenient.estimate(rgb, depth, K, {cyl: two}) == {}
+    # partly missing depth (NaN holes) still gives a finite pose
+    holes = depth.copy()
+    holes[::2] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = estimator.estimate(rgb, holes, K, masks)
+    assert set(out) == {box, cyl}
+    assert all(np.isfinite(np.concatenate([R.ravel(), t, [s]])).all()
+               for R, t, s in out.values())
+
+
+def test_inputs_are_validated(root, estimator):
+    rgb, depth, K, masks, _ = load_frame(root)
+    bad = [
+        ((rgb.astype(np.float32), depth, K, masks), "uint8"),
+        ((rgb[..., :2], depth, K, masks), r"\(H, W, 3\)"),
+        ((rgb, depth[:-1], K, masks), "depth must be"),
+        ((rgb, (depth * 1000).astype(np.uint16), K, masks), "metres"),
+        ((rgb, depth, K[:2], masks), "K must be"),
+        ((rgb, depth, -K, masks), "fx, fy > 0"),
+        ((rgb, depth, K, {1: masks[1][:-1]}), "mask of object 1"),
+        ((rgb, depth, K, {1: masks[1].astype(np.float32)}), "bool"),
+        ((rgb, depth, K, [masks[1]]), "dict"),
+    ]
+    for args, match in bad:
+        with pytest.raises(InputError, match=match):
+            estimator.estimate(*args)
+    assert estimator.estimate(rgb, depth, K, {}) == {}
+    out = estimator.estimate(rgb, depth, K, {1: masks[1].astype(np.uint8)})   # 0/1 ints are fine
+    assert list(out) == [1]
+
+
+def test_methods_and_settings(ckpt, root):
+    rgb, depth, K, masks, poses = load_frame(root)
+    for method in ("svd", "ransac"):
+        est = PoseEstimator.from_checkpoint(ckpt, method=method, doe_keypoints=False)
+        out = est.estimate(rgb, depth, K, masks)
+        assert set(out) == set(masks) and est.settings.method == method
+    with pytest.raises(ConfigError, match="method"):
+        PoseEstimator.from_checkpoint(ckpt, method="icp")
+    with pytest.raises(CheckpointError):
+        PoseEstimator.from_checkpoint(ckpt.parent / "missing.pt")
+    with pytest.raises(ConfigError, match="temperature"):
+        EstimatorSettings(temperature=0.0)
+
+
+def test_estimate_batch_matches_the_frame_api(root, estimator):
+    """The frame API and the batch API are one code path: same crops -> same poses."""
+    from rede.data import crop_and_sample
+    rgb, depth, K, masks, _ = load_frame(root)
+    crops, ids = [], []
+    for obj_id, m in masks.items():
+        rng = np.random.default_rng(np.random.SeedSequence([estimator.settings.seed, obj_id]))
+        crops.append(crop_and_sample(rgb, depth, m, K, estimator.data_cfg, rng))
+        ids.append(obj_id)
+    batch = {k: torch.from_numpy(np.stack([c[k] for c in crops]))
+             for k in ("rgb", "points", "choose")}
+    batch["obj_id"] = torch.tensor(ids)
+    est = estimator.estimate_batch(batch)
+    out = estimator.estimate(rgb, depth, K, masks)
+    for i, obj_id in enumerate(ids):
+        np.testing.assert_allclose(out[obj_id][0], est.R[i].double().numpy(), atol=1e-6)
+        np.testing.assert_allclose(out[obj_id][1], est.t[i].double().numpy(), atol=1e-6)
+    with pytest.raises(InputError, match="not in the checkpoint"):
+        estimator.estimate_batch({**batch, "obj_id": torch.tensor([1, 7])})

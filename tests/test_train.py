@@ -1,0 +1,227 @@
+"""Training loop, resuming, scene-wise validation split and checkpoints (tiny CPU runs)."""
+import argparse
+import csv
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+import fixtures_rede
+from rede.checkpoint import CheckpointError, load_checkpoint, object_table_from_dict, \
+    object_table_to_dict, save_checkpoint
+from rede.cli import main
+from rede.evaluate import evaluate
+from rede.keypoints import load_object_table
+from rede.network import NetworkConfig, REDENet
+from rede.train import SceneSubset, TrainConfig, learning_rate, split_scenes, train
+from sim.config import ConfigError, build_config
+from rede.data import BOPFrameSource
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)     # the test machine's cores are shared: avoid oversubscription
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    return fixtures_rede.build(tmp_path_factory.mktemp("bop"))
+
+
+@pytest.fixture(scope="module")
+def trained(root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    result = fixtures_rede.train_tiny(root, out, val_fraction=0.34)
+    return out, result
+
+
+# --------------------------------------------------------------------------- training
+def test_loss_decreases_and_adds_accuracy_rises(root, trained, tmp_path):
+    out, result = trained
+    hist = result["history"]
+    assert len(hist) == 8 and [h["epoch"] for h in hist] == list(range(8))
+    # offsets only for epochs 0-3, then the DOE pose loss joins
+    assert all(h["pose"] == 0 for h in hist[:4]) and all(h["pose"] > 0 for h in hist[4:])
+    assert hist[3]["offset"] < 0.5 * hist[0]["offset"]
+    assert hist[-1]["offset"] < 0.5 * hist[0]["offset"]
+    assert hist[-1]["pose"] < hist[4]["pose"]
+    trained_rep = evaluate(out / "last.pt", root, fixtures_rede.SPLIT)
+    untrained = fixtures_rede.untrained_checkpoint(root, tmp_path / "untrained.pt")
+    untrained_rep = evaluate(untrained, root, fixtures_rede.SPLIT)
+    t, u = trained_rep["mean"], untrained_rep["mean"]
+    assert t["count"] == u["count"] > 10
+    assert t["adds_below_2cm"] >= u["adds_below_2cm"] + 30
+    assert t["adds_auc"] > u["adds_auc"] + 3
+    assert t["add_s_auc"] > u["add_s_auc"] + 3
+
+
+def test_run_folder_log_and_best_checkpoint(trained):
+    out, result = trained
+    assert (out / "config.yaml").is_file() and result["last"] == out / "last.pt"
+    assert result["best"] == out / "best.pt" and result["best"].is_file()
+    with open(out / "log.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    epochs = [r for r in rows if r["kind"] == "epoch"]
+    assert [int(r["epoch"]) for r in epochs] == list(range(8))
+    assert any(r["kind"] == "step" for r in rows)
+    val = [float(r["val_add_s_auc"]) for r in epochs]
+    assert all(0 <= v <= 100 for v in val) and int(epochs[0]["val_count"]) > 0
+    assert result["best_metric"] == pytest.approx(max(val), abs=1e-4)
+    best = load_checkpoint(out / "best.pt")
+    assert best["optimizer"] is None
+    assert best["history"][-1]["val_add_s_auc"] == result["best_metric"]
+    last = load_checkpoint(out / "last.pt")
+    assert last["epoch"] == 8 and last["step"] == result["step"] > 0
+    assert last["config"]["network"]["n_objects"] == 2
+
+
+def test_resume_after_interruption_matches_straight_run(root, tmp_path):
+    cfg = fixtures_rede.tiny_config(epochs=3, pose_loss_start_epoch=2, max_steps_per_epoch=3)
+    straight = train(cfg, root, fixtures_rede.SPLIT, tmp_path / "straight", progress=False)
+
+    def interrupt(epoch, row):
+        if epoch == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, root, fixtures_rede.SPLIT, tmp_path / "cut", progress=False,
+              on_epoch_end=interrupt)
+    assert load_checkpoint(tmp_path / "cut" / "last.pt")["epoch"] == 2
+    with pytest.raises(Exception, match="--resume"):
+        train(cfg, root, fixtures_rede.SPLIT, tmp_path / "cut", progress=False)
+    # resume through the CLI: the stored configuration is used
+    assert main(["train", "--data", str(root), "--split", fixtures_rede.SPLIT,
+                 "--out", str(tmp_path / "cut"), "--resume", "--quiet"]) == 0
+    a = load_checkpoint(tmp_path / "straight" / "last.pt")
+    b = load_checkpoint(tmp_path / "cut" / "last.pt")
+    assert a["epoch"] == b["epoch"] == 3 and a["step"] == b["step"]
+    for k in a["model"]:
+        torch.testing.assert_close(a["model"][k], b["model"][k], rtol=1e-5, atol=1e-6)
+    for ha, hb in zip(a["history"], b["history"]):
+        assert ha["loss"] == pytest.approx(hb["loss"], rel=1e-5)
+    with open(tmp_path / "cut" / "log.csv", newline="") as f:
+        assert [int(r["epoch"]) for r in csv.DictReader(f) if r["kind"] == "epoch"] == [0, 1, 2]
+
+
+def test_resume_rejects_a_changed_config(root, tmp_path):
+    cfg = fixtures_rede.tiny_config(epochs=1, max_steps_per_epoch=1)
+    train(cfg, root, fixtures_rede.SPLIT, tmp_path, progress=False)
+    with pytest.raises(ConfigError, match="lr"):
+        train(dataclasses.replace(cfg, epochs=2, lr=1e-2), root, fixtures_rede.SPLIT, tmp_path,
+              progress=False, resume=True)
+
+
+def test_validation_holds_out_whole_scenes(root):
+    train_ids, val_ids = split_scenes([0, 1, 2, 5], 0.3, seed=0)
+    assert len(val_ids) == 1 and sorted(train_ids + val_ids) == [0, 1, 2, 5]
+    assert split_scenes([0, 1, 2, 5], 0.3, seed=0) == (train_ids, val_ids)
+    assert split_scenes([0, 1], 0.0, seed=0) == ([0, 1], [])
+    with pytest.raises(ConfigError, match="2 scenes"):
+        split_scenes([3], 0.5, seed=0)
+    source = BOPFrameSource(root, fixtures_rede.SPLIT)
+    a, b = SceneSubset(source, [0, 2]), SceneSubset(source, [1])
+    assert len(a) + len(b) == len(source)
+    assert set(a.refs[:, 0]) == {0, 2} and set(b.refs[:, 0]) == {1}
+    assert b.load(0).frame[0] == 1 and b.obj_id(0) == int(b.refs[0, 3])
+
+
+def test_learning_rate_schedules():
+    cfg = TrainConfig(epochs=11, lr=1e-3, lr_min=1e-5)
+    assert learning_rate(cfg, 0) == pytest.approx(1e-3)
+    assert learning_rate(cfg, 10) == pytest.approx(1e-5)
+    assert learning_rate(cfg, 5) == pytest.approx((1e-3 + 1e-5) / 2)
+    step = dataclasses.replace(cfg, lr_schedule="step", lr_step_epochs=4, lr_gamma=0.5)
+    assert [learning_rate(step, e) for e in (0, 3, 4, 8)] == pytest.approx(
+        [1e-3, 1e-3, 5e-4, 2.5e-4])
+    with pytest.raises(ConfigError):
+        TrainConfig(lr_schedule="linear")
+
+
+def test_yaml_preset_loads_with_nested_sections():
+    from pathlib import Path
+    cfg = build_config(TrainConfig, None, Path(__file__).parents[1] / "configs" / "rede_light.yaml")
+    assert cfg.network.preset == "light" and cfg.data.num_points == 256
+    assert cfg.loss.beta == pytest.approx(0.1) and cfg.batch_size == 16 and cfg.num_workers == 2
+
+
+# --------------------------------------------------------------------------- checkpoints
+@pytest.fixture(scope="module")
+def saved(root, tmp_path_factory):
+    objects = load_object_table(root, n_model_points=50)
+    torch.manual_seed(0)
+    model = REDENet(NetworkConfig(n_objects=len(objects), cnn_widths=(8, 8, 8, 8),
+                                  point_dims=(8, 8), fusion_dim=8, global_dim=8, head_dims=(8,)))
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    out = model(torch.randn(2, 3, 16, 16), torch.randn(2, 5, 3), torch.randint(0, 256, (2, 5)),
+                torch.zeros(2, dtype=torch.long))
+    out["offsets"].square().sum().backward()
+    opt.step()
+    path = tmp_path_factory.mktemp("ckpt") / "model.pt"
+    save_checkpoint(path, model, opt, 4, {"lr": 1e-3, "nested": {"sizes": (1, 2)}}, objects,
+                    {"note": "x"}, step=17, history=[{"epoch": 0, "loss": 1.5}])
+    return path, model, opt, objects
+
+
+def test_checkpoint_round_trip(saved):
+    path, model, opt, objects = saved
+    state = load_checkpoint(path)
+    assert state["epoch"] == 4 and state["step"] == 17 and state["extra"] == {"note": "x"}
+    assert state["config"] == {"lr": 1e-3, "nested": {"sizes": [1, 2]}}
+    assert state["history"] == [{"epoch": 0, "loss": 1.5}]
+    for k, v in model.state_dict().items():
+        assert torch.equal(state["model"][k], v)
+    torch.load(path, weights_only=True)          # plain content only
+    opt2 = torch.optim.Adam(model.parameters(), lr=1e-3)
+    opt2.load_state_dict(state["optimizer"])
+    a, b = opt.state_dict()["state"][0], opt2.state_dict()["state"][0]
+    assert torch.equal(a["exp_avg"], b["exp_avg"])
+    table = object_table_from_dict(state["objects"])
+    assert table.obj_ids == objects.obj_ids
+    for i in objects:
+        o, r = objects[i], table[i]
+        np.testing.assert_array_equal(o.model_points, r.model_points)
+        np.testing.assert_array_equal(o.keypoints, r.keypoints)
+        assert (o.diameter, o.symmetric) == (r.diameter, r.symmetric)
+        assert o.sym_continuous == r.sym_continuous
+        np.testing.assert_array_equal(o.sym_discrete, r.sym_discrete)
+    assert object_table_to_dict(table)[2]["sym_continuous"] == [[[0.0, 0.0, 1.0], [0.0, 0.0, 0.0]]]
+    assert not list(path.parent.glob(".*tmp"))   # no temporary file left behind
+
+
+def test_checkpoint_errors_name_the_file(saved, tmp_path):
+    path = saved[0]
+    raw = path.read_bytes()
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(raw[: len(raw) // 2])
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(np.random.default_rng(0).bytes(4096))
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(3)}, other)
+    pickled = tmp_path / "pickled.pt"
+    torch.save({"format": "rede-checkpoint", "obj": argparse.Namespace(a=1)},
+               pickled)
+    for bad in (truncated, garbage, other, pickled, tmp_path / "missing.pt", tmp_path):
+        with pytest.raises(CheckpointError) as e:
+            load_checkpoint(bad)
+        msg = str(e.value)
+        assert str(bad) in msg and "\n" not in msg
+
+
+def test_save_rejects_unstorable_values(saved, tmp_path):
+    _, model, _, objects = saved
+    with pytest.raises(TypeError, match="cannot store"):
+        save_checkpoint(tmp_path / "x.pt", model, None, 0, {"f": object()}, objects)
+    assert not (tmp_path / "x.pt").exists()
+
+
+def test_cli_reports_a_bad_checkpoint_in_one_line(root, tmp_path, capsys):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    rc = main(["eval", "--data", str(root), "--split", fixtures_rede.SPLIT, "--ckpt", str(bad),
+               "--quiet", "--workers", "0"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and str(bad) in err and len(err.splitlines()) == 1
