@@ -162,23 +162,25 @@ def solver_bank(model_kps: Tensor, pred_kps: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def candidate_residuals(R: Tensor, t: Tensor, model_points: Tensor, scene_points: Tensor,
-                        chunk_elements: int = CHUNK_ELEMENTS) -> Tensor:
+                        chunk_elements: int = CHUNK_ELEMENTS, backend: str = "auto") -> Tensor:
     """Mean nearest-model-point distance of the scene points under each candidate pose.
 
     R (B, C, 3, 3), t (B, C, 3), model_points (B, M, 3), scene_points (B, N, 3)
     -> residuals (B, C), metres: ``mean_n min_m |R_c m + t_c - s_n|``.
 
     Computed as ``min_m |m - R_c^T (s_n - t_c)|``: the N scene points are moved into each
-    candidate's model frame, so the model cloud stays fixed.  Cost: B*C*N*M distance
-    evaluations (C = 84, N = 500, M = 1000: 42 M per object), in chunks of at most
-    ``chunk_elements`` distances (memory ~ 4 bytes each in float32, plus B*C*N*3 for the
-    transformed points).  Differentiable w.r.t. R, t and both clouds (the argmin is piecewise
-    constant; the distance is recomputed exactly from the chosen pair).
+    candidate's model frame, so the model cloud stays fixed and B*C*N nearest-neighbour
+    queries against B fixed clouds remain (:func:`rede.geometry.nearest_neighbors`):
+    ``backend="cdist"`` brute force, B*C*N*M distances (C = 84, N = 500, M = 1000: 42 M per
+    object) in chunks of at most ``chunk_elements``; ``"kdtree"`` one cKDTree per object,
+    ~C*N*log M; ``"auto"``: kdtree on CPU, cdist on GPU.  Extra memory B*C*N*3 for the moved
+    points.  Differentiable w.r.t. R, t and both clouds (the argmin is piecewise constant; the
+    distance is recomputed exactly from the chosen pair).
     """
     Bn, C = R.shape[:2]
     N = scene_points.shape[-2]
     local = inverse_transform_points(R, t, scene_points.unsqueeze(1))   # (B, C, N, 3)
-    d, _ = nearest_neighbors(local.reshape(Bn, C * N, 3), model_points, chunk_elements)
+    d, _ = nearest_neighbors(local.reshape(Bn, C * N, 3), model_points, chunk_elements, backend)
     return d.view(Bn, C, N).mean(-1)
 
 
@@ -312,6 +314,7 @@ def estimate_pose(points: Tensor, offsets: Tensor, conf: Tensor, model_kps: Tens
                   doe_keypoints: bool = True, doe_pose: bool = True, method: str = "doe",
                   n_residual_points: int | None = None, n_model_points: int | None = None,
                   ransac_iterations: int = 128, ransac_threshold: float = 0.02,
+                  residual_backend: str = "auto",
                   generator: torch.Generator | None = None) -> PoseEstimate:
     """REDE pose from per-point keypoint votes.
 
@@ -325,7 +328,9 @@ def estimate_pose(points: Tensor, offsets: Tensor, conf: Tensor, model_kps: Tens
       ``doe_pose=False`` turns ``"doe"`` into ``"svd"`` (the "DOE for pose off" ablation).
     - ``n_residual_points`` / ``n_model_points``: score the candidates on a random subset of
       that many scene / model points (drawn with ``generator``; None = all) - the residual
-      step costs B * C(K,3) * N * M distances, so this is the speed knob.
+      step costs B * C(K,3) * N nearest-neighbour queries among M points, so this is the
+      speed knob; ``residual_backend`` picks how they are found (see
+      :func:`candidate_residuals`).
     """
     if method not in METHODS:
         raise PoseEstimationError(f"unknown pose method {method!r}; choose one of {METHODS}")
@@ -346,7 +351,7 @@ def estimate_pose(points: Tensor, offsets: Tensor, conf: Tensor, model_kps: Tens
     Rc, tc = solver_bank(model_kps, kps)
     scene = random_subset(points, n_residual_points, generator)
     model = random_subset(model_points.to(kps.dtype), n_model_points, generator)
-    res = candidate_residuals(Rc, tc, model, scene)
+    res = candidate_residuals(Rc, tc, model, scene, backend=residual_backend)
     w = pose_weights(res, temperature)
     R, t = _aggregate(Rc, tc, res, w)
     return PoseEstimate(R, t, kps, Rc, tc, res, w)

@@ -85,7 +85,8 @@ def test_kabsch_fixes_reflection():
     B = A * torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)   # a mirror image
     R, _ = doe.kabsch(A, B)
     assert torch.allclose(torch.linalg.det(R), torch.ones(3, dtype=torch.float64))
-    assert torch.allclose(R @ R.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand(3, 3, 3))
+    eye = torch.eye(3, dtype=torch.float64).expand(3, 3, 3)
+    assert torch.allclose(R @ R.transpose(-1, -2), eye)
 
 
 def test_kabsch_gradients_match_finite_differences():
@@ -116,7 +117,8 @@ def test_kabsch_degenerate_inputs_finite_values_and_grads(kind, dtype):
         w = torch.zeros(2, 6, dtype=dtype)
     else:  # a square: two equal singular values
         sq = torch.tensor([[1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0]], dtype=dtype)
-        A, B, w = sq.expand(2, 4, 3).clone(), sq.expand(2, 4, 3).clone(), torch.ones(2, 4, dtype=dtype)
+        A, B = sq.expand(2, 4, 3).clone(), sq.expand(2, 4, 3).clone()
+        w = torch.ones(2, 4, dtype=dtype)
     A.requires_grad_(True)
     B.requires_grad_(True)
     w.requires_grad_(True)
@@ -161,9 +163,15 @@ def test_candidate_residuals_equal_brute_force_reference():
         for c in range(C):
             moved = model[b].numpy() @ R[b, c].numpy().T + t[b, c].numpy()
             want[b, c] = cKDTree(moved).query(scene[b].numpy())[0].mean()
-    for chunk in (doe.CHUNK_ELEMENTS, 500):          # one chunk, and many small ones
-        got = doe.candidate_residuals(R, t, model, scene, chunk_elements=chunk)
+    for backend, chunk in (("cdist", doe.CHUNK_ELEMENTS), ("cdist", 500), ("kdtree", 500)):
+        got = doe.candidate_residuals(R, t, model, scene, chunk_elements=chunk, backend=backend)
         np.testing.assert_allclose(got.numpy(), want, rtol=1e-10, atol=1e-12)
+    # float32 too, and gradients reach the poses
+    R32, t32 = R.float().requires_grad_(True), t.float().requires_grad_(True)
+    got = doe.candidate_residuals(R32, t32, model.float(), scene.float())
+    np.testing.assert_allclose(got.detach().numpy(), want, rtol=1e-5, atol=1e-7)
+    gR, gt = torch.autograd.grad(got.sum(), (R32, t32))
+    assert torch.isfinite(gR).all() and gt.abs().min() > 0
 
 
 def test_aggregate_keypoints_weighted_and_plain():
@@ -208,7 +216,8 @@ def test_aggregate_poses_weights_and_identical_candidates():
     t = torch.randn(2, 5, 3, generator=g, dtype=torch.float64)
     res = torch.tensor([[0.0, 1, 1, 1, 1], [1, 1, 0.0, 1, 1]], dtype=torch.float64)
     Ra, ta = doe.aggregate_poses(R, t, res, temperature=1e-3)   # ~hard arg-min
-    assert torch.allclose(Ra, R[[0, 1], [0, 2]], atol=1e-9) and torch.allclose(ta, t[[0, 1], [0, 2]])
+    assert torch.allclose(Ra, R[[0, 1], [0, 2]], atol=1e-9)
+    assert torch.allclose(ta, t[[0, 1], [0, 2]])
     w = doe.pose_weights(res, 0.5)
     _, ta = doe.aggregate_poses(R, t, res, temperature=0.5)
     assert torch.allclose(ta, (w[..., None] * t).sum(1))

@@ -60,7 +60,8 @@ def test_symmetric_object_rotated_about_its_axis(cylinder):
     assert max(adds_vals) < 0.004                     # ~ the point spacing
     assert np.all(np.diff(add_vals) > 0) and add_vals[-1] > 0.04
     # batched, mixed symmetric flags, torch in -> torch out
-    Rs = torch.as_tensor(np.stack([R_gt @ Rotation.from_euler("z", 90, degrees=True).as_matrix()] * 2))
+    Rz = Rotation.from_euler("z", 90, degrees=True).as_matrix()
+    Rs = torch.as_tensor(np.stack([R_gt @ Rz] * 2))
     tb = torch.as_tensor(np.stack([t_gt] * 2))
     Rg = torch.as_tensor(np.stack([R_gt] * 2))
     both = metrics.add_or_adds(Rs, tb, Rg, tb, torch.as_tensor(cylinder), [True, False])
