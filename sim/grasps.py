@@ -1,0 +1,638 @@
+"""Per-object grasp sets for the Panda hand: antipodal sampling, collision filtering, and
+simulated lift trials with a floating hand.
+
+Frames. A grasp is a (4, 4) ``T_obj_grasp`` in the object's mesh frame (metres), in the
+convention of :mod:`sim.gripper`: +z the approach direction, x the closing direction, origin
+between the fingertip pads.  ``T_world_grasp = T_world_mesh @ T_obj_grasp``.
+
+Pipeline (:func:`build_grasp_set`):
+
+1. :func:`sample_antipodal_grasps`: surface points, a closing direction drawn in the friction
+   cone about the inward normal, a ray cast through the object to the opposite surface; pairs
+   whose both normals lie in the friction cone and whose distance fits the hand become
+   grasps, each with several approach directions (rotations about the closing axis).
+2. :func:`filter_collision`: the hand's boxes (palm, fingers opened, swept back along the
+   approach) must not contain object surface points (python-fcl is not a dependency).
+3. :func:`simulate_grasp`: the object alone, resting on a plane in one of its stable poses
+   (found by dropping it), the floating hand goes to the pre-grasp 10 cm back, approaches,
+   closes, lifts 20 cm and holds 1 s; success when the object is still between both fingers
+   and off the plane.  A grasp is kept when it succeeds in ``min_success`` of ``trials``
+   trials with the object pose jittered (as a pose estimate would be).
+
+Grasp sets are cached as ``.npz`` files keyed by the mesh files' content and the config
+(:func:`load_or_build_grasps`); :func:`build_grasp_sets` does a whole object set with a
+progress bar (what ``rede assets grasps`` calls).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+import time
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pybullet
+import pybullet_data
+
+from sim.bullet import Bullet, PhysicsConfig
+from sim.config import ConfigError, to_dict
+from sim.gripper import MAX_WIDTH, GripperGeometry, points_in_boxes
+from sim.objects import ObjectSpec, default_cache_dir, load_mesh
+
+CACHE_VERSION = 1
+
+
+@dataclass
+class GraspConfig:
+    """How grasp sets are sampled and verified."""
+    n_candidates: int = field(default=1000, metadata={
+        "help": "surface points drawn for antipodal sampling"})
+    n_approaches: int = field(default=8, metadata={
+        "help": "approach directions (rotations about the closing axis) per antipodal pair"})
+    max_width: float = field(default=MAX_WIDTH, metadata={"help": "widest grasp, m"})
+    min_width: float = field(default=0.002, metadata={"help": "narrowest grasp, m"})
+    friction_coef: float = field(default=0.5, metadata={
+        "help": "friction coefficient of the antipodal friction cones"})
+    collision_margin: float = field(default=0.002, metadata={
+        "help": "clearance, m, the hand boxes are grown by in the collision check"})
+    max_simulated: int = field(default=24, metadata={
+        "help": "most collision-free candidates verified in simulation per object"})
+    trials: int = field(default=5, metadata={"help": "jittered lift trials per candidate"})
+    min_success: float = field(default=0.9, metadata={
+        "help": "fraction of trials a kept grasp must lift the object in"})
+    jitter_translation: float = field(default=0.005, metadata={
+        "help": "largest object position error in a trial, m"})
+    jitter_rotation_deg: float = field(default=5.0, metadata={
+        "help": "largest object rotation error in a trial, degrees"})
+    pregrasp_distance: float = field(default=0.1, metadata={
+        "help": "the hand starts this far back along the approach, m"})
+    lift_height: float = field(default=0.2, metadata={"help": "lift after closing, m"})
+    hold_seconds: float = field(default=1.0, metadata={"help": "hold after the lift, s"})
+    close_force: float = field(default=40.0, metadata={"help": "finger closing force, N"})
+    hand_speed: float = field(default=0.3, metadata={"help": "floating hand speed, m/s"})
+    max_approach_angle_deg: float = field(default=75.0, metadata={
+        "help": "a candidate is tried in the resting pose where its approach is closest to "
+                "straight down, if within this angle of it"})
+    max_rest_poses: int = field(default=8, metadata={
+        "help": "most resting poses the object is tried in (the most distinct stable poses)"})
+    min_rest_probability: float = field(default=0.01, metadata={
+        "help": "stable poses less likely than this (quasi-static drop) are not used"})
+    seed: int = field(default=0, metadata={"help": "random seed (combined with the object name)"})
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+
+    def __post_init__(self):
+        if isinstance(self.physics, dict):
+            from sim.config import from_dict
+            self.physics = from_dict(PhysicsConfig, self.physics, "physics")
+        for name in ("n_candidates", "n_approaches", "max_simulated", "trials", "max_rest_poses"):
+            v = getattr(self, name)
+            if int(v) != v or v < 1:
+                raise ConfigError(f"{name} must be an integer >= 1, got {v!r}")
+        if not 0 < self.min_width < self.max_width <= MAX_WIDTH:
+            raise ConfigError(f"need 0 < min_width < max_width <= {MAX_WIDTH}, got "
+                              f"{self.min_width!r}, {self.max_width!r}")
+        if not 0 < self.min_success <= 1:
+            raise ConfigError(f"min_success must be in (0, 1], got {self.min_success!r}")
+        for name in ("friction_coef", "pregrasp_distance", "lift_height", "close_force",
+                     "hand_speed"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)!r}")
+
+
+@dataclass
+class GraspSet:
+    """The verified grasps of one object, in its mesh frame."""
+    T_obj_grasp: np.ndarray            # (G, 4, 4)
+    widths: np.ndarray                 # (G,) distance between the two contacts, m
+    scores: np.ndarray                 # (G,) fraction of jittered trials that lifted the object
+    stats: dict = field(default_factory=dict)   # counts per stage, build time
+
+    def __len__(self) -> int:
+        return len(self.widths)
+
+
+# ----------------------------------------------------------------------- antipodal sampling
+
+def cast_rays(mesh, origins: np.ndarray, directions: np.ndarray, max_distance: float
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """First hit of each ray with the triangles of ``mesh`` (front or back faces).
+
+    origins, directions (R, 3) (directions unit) -> hit (R,) bool, points (R, 3),
+    normals (R, 3) of the hit triangles oriented along the ray direction.  Uses PyBullet's
+    BVH ray test on a static concave mesh in a private client (trimesh's ray module would
+    need rtree or embree).
+    """
+    from pybullet_utils.bullet_client import BulletClient
+    origins = np.asarray(origins, float).reshape(-1, 3)
+    directions = np.asarray(directions, float).reshape(-1, 3)
+    c = BulletClient(connection_mode=pybullet.DIRECT)
+    try:
+        shape = c.createCollisionShape(pybullet.GEOM_MESH, vertices=np.asarray(mesh.vertices).tolist(),
+                                       indices=np.asarray(mesh.faces).ravel().tolist(),
+                                       flags=pybullet.GEOM_FORCE_CONCAVE_TRIMESH)
+        c.createMultiBody(0, shape)
+        ends = origins + max_distance * directions
+        out = []
+        batch = pybullet.MAX_RAY_INTERSECTION_BATCH_SIZE
+        for i in range(0, len(origins), batch):
+            out += c.rayTestBatch(origins[i:i + batch].tolist(), ends[i:i + batch].tolist())
+    finally:
+        c.disconnect()
+    hit = np.array([r[0] >= 0 for r in out], bool)
+    points = np.array([r[3] for r in out], float).reshape(-1, 3)
+    normals = np.array([r[4] for r in out], float).reshape(-1, 3)
+    normals *= np.where(np.sum(normals * directions, 1) < 0, -1.0, 1.0)[:, None]
+    return hit, points, normals
+
+
+def _perpendicular(x: np.ndarray) -> np.ndarray:
+    """(N, 3) unit vectors perpendicular to the unit vectors ``x`` (N, 3)."""
+    ref = np.where(np.abs(x[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    u = np.cross(x, ref)
+    return u / np.linalg.norm(u, axis=1, keepdims=True)
+
+
+def grasp_frames(centers: np.ndarray, axes: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Grasp poses (N, A, 4, 4) at ``centers`` (N, 3), closing along the unit ``axes`` (N, 3),
+    approach z rotated by ``angles`` (N, A) radians about the axis from a reference
+    perpendicular."""
+    u = _perpendicular(axes)
+    v = np.cross(axes, u)
+    cos, sin = np.cos(angles)[..., None], np.sin(angles)[..., None]
+    z = cos * u[:, None] + sin * v[:, None]                      # (N, A, 3)
+    x = np.broadcast_to(axes[:, None], z.shape)
+    y = np.cross(z, x)
+    T = np.zeros(z.shape[:2] + (4, 4))
+    T[..., :3, 0], T[..., :3, 1], T[..., :3, 2] = x, y, z
+    T[..., :3, 3] = centers[:, None]
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def sample_antipodal_grasps(mesh, n_candidates: int, rng: np.random.Generator,
+                            max_width: float = MAX_WIDTH, friction_coef: float = 0.5,
+                            n_approaches: int = 8, min_width: float = 0.005
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """Antipodal grasps on ``mesh`` (trimesh, metres): poses (G, 4, 4) and widths (G,).
+
+    For each of ``n_candidates`` area-uniform surface points p1 (outward normal n1), a closing
+    direction d is drawn uniformly in the friction cone about -n1 and a ray is cast from p1
+    along d to the opposite surface p2 (outward normal n2).  The pair is kept when
+    ``min_width <= |p2 - p1| <= max_width`` and both n1 and n2 are within the friction cone
+    (half angle ``atan(friction_coef)``) of the closing line.  Each pair gives
+    ``n_approaches`` grasps at its midpoint, x along d, approach z evenly spaced about x
+    (random phase).  Grasps are in the mesh frame; every grasp has its two contacts at
+    ``T[:3, 3] -/+ width / 2 * T[:3, 0]``.
+    """
+    import trimesh
+    n_candidates = int(n_candidates)
+    half_angle = np.arctan(friction_coef)
+    seed = int(rng.integers(2**31))
+    p1, face = trimesh.sample.sample_surface(mesh, n_candidates, seed=seed)
+    n1 = np.asarray(mesh.face_normals)[face]
+    # closing direction: uniform in the cone (solid angle) about -n1
+    cos_t = 1 - rng.random(n_candidates) * (1 - np.cos(half_angle))
+    phi = rng.random(n_candidates) * 2 * np.pi
+    u = _perpendicular(-n1)
+    v = np.cross(-n1, u)
+    sin_t = np.sqrt(1 - cos_t ** 2)[:, None]
+    d = cos_t[:, None] * -n1 + sin_t * (np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * v)
+    start = p1 - 1e-4 * n1                                       # just inside the surface
+    hit, p2, n2 = cast_rays(mesh, start, d, max_width + 1e-3)
+    width = np.linalg.norm(p2 - p1, axis=1)
+    cos_lim = np.cos(half_angle) - 1e-9
+    ok = hit & (width >= min_width) & (width <= max_width)
+    ok &= (np.sum(-n1 * d, 1) >= cos_lim) & (np.sum(n2 * d, 1) >= cos_lim)
+    p1, p2, d = p1[ok], p2[ok], d[ok]
+    axes = (p2 - p1) / np.linalg.norm(p2 - p1, axis=1, keepdims=True)
+    angles = (rng.random(len(axes))[:, None] + np.arange(n_approaches)) * (2 * np.pi / n_approaches)
+    T = grasp_frames((p1 + p2) / 2, axes, angles).reshape(-1, 4, 4)
+    widths = np.repeat(np.linalg.norm(p2 - p1, axis=1), n_approaches)
+    return T, widths
+
+
+# ----------------------------------------------------------------------- collision filter
+
+def filter_collision(grasps: np.ndarray, mesh, gripper: GripperGeometry | None = None,
+                     width: float = MAX_WIDTH, approach: float = 0.1, margin: float = 0.002,
+                     n_points: int = 3000, seed: int = 0, chunk: int = 64) -> np.ndarray:
+    """Which grasps (G, 4, 4) leave the opened hand clear of ``mesh``: (G,) bool.
+
+    The palm and finger boxes of ``gripper`` (fingers ``width`` apart), grown by ``margin``
+    and extended back along -z by ``approach`` (the path from the pre-grasp), must contain
+    none of ``n_points`` area-uniform samples of the mesh surface.
+    """
+    import trimesh
+    gripper = gripper or GripperGeometry()
+    grasps = np.asarray(grasps, float).reshape(-1, 4, 4)
+    pts, _ = trimesh.sample.sample_surface(mesh, int(n_points), seed=seed)
+    pts = np.asarray(pts, np.float32)
+    centers, halves = gripper.boxes(width)
+    centers[:, 2] -= approach / 2                                # sweep back along -z
+    halves[:, 2] += approach / 2
+    free = np.ones(len(grasps), bool)
+    for i in range(0, len(grasps), chunk):
+        T = grasps[i:i + chunk].astype(np.float32)
+        local = (pts[None] - T[:, None, :3, 3]) @ T[:, :3, :3]     # (g, N, 3) in grasp frames
+        free[i:i + chunk] = ~points_in_boxes(local, centers, halves, margin).any(-1)
+    return free
+
+
+# ----------------------------------------------------------------------- simulation
+
+def _translate(T: np.ndarray, offset_local=None, offset_world=None) -> np.ndarray:
+    out = np.array(T, float)
+    if offset_local is not None:
+        out[:3, 3] += out[:3, :3] @ np.asarray(offset_local, float)
+    if offset_world is not None:
+        out[:3, 3] += np.asarray(offset_world, float)
+    return out
+
+
+OUTCOMES = ("lifted", "pregrasp_collision", "missed", "dropped_in_lift", "dropped_in_hold")
+
+
+def grasp_outcome(bullet: Bullet, hand, body: int, T_world_grasp: np.ndarray,
+                  cfg: GraspConfig | None = None, support: int | None = None) -> str:
+    """One grasp trial of the floating ``hand`` on ``body`` (at rest) in ``bullet``; one of
+    :data:`OUTCOMES`.
+
+    The hand is put at the pre-grasp (``pregrasp_distance`` back along the grasp's -z), fully
+    open; it approaches ``T_world_grasp`` (4, 4), closes with ``close_force``, lifts
+    ``lift_height`` along world +z and holds ``hold_seconds``.  "lifted": both fingers still
+    touch the object and it rose by at least half the lift.  A pre-grasp already touching the
+    object or ``support`` is a "pregrasp_collision"; fingers that close on nothing or touch
+    the object with one finger only "missed".
+    """
+    cfg = cfg or GraspConfig()
+    c = bullet.client
+    T_grasp = np.asarray(T_world_grasp, float)
+    z0 = bullet.positions([body])[0, 2]
+    hand.reset(_translate(T_grasp, offset_local=(0, 0, -cfg.pregrasp_distance)), MAX_WIDTH)
+    for other in (body, support):
+        if other is not None and c.getClosestPoints(hand.body, other, 0.0):
+            return "pregrasp_collision"
+    steps = lambda dist: int(2 * dist / (hand.speed * hand.dt)) + 60   # noqa: E731
+    hand.move_tcp(T_grasp, max_steps=steps(cfg.pregrasp_distance))
+    if hand.close(cfg.close_force) < 1e-3 or not all(hand.fingers_in_contact_with(body)):
+        return "missed"
+    hand.move_tcp(_translate(T_grasp, offset_world=(0, 0, cfg.lift_height)),
+                  max_steps=steps(cfg.lift_height))
+
+    def held() -> bool:
+        return bullet.positions([body])[0, 2] - z0 >= cfg.lift_height / 2 \
+            and all(hand.fingers_in_contact_with(body))
+
+    if not held():
+        return "dropped_in_lift"
+    hold, check = int(round(cfg.hold_seconds / hand.dt)), 30
+    for done in range(0, hold, check):
+        bullet.step(min(check, hold - done))
+        if not held():
+            return "dropped_in_hold"
+    return "lifted"
+
+
+def simulate_grasp(bullet: Bullet, hand, body: int, T_world_grasp: np.ndarray,
+                   cfg: GraspConfig | None = None, support: int | None = None) -> bool:
+    """Whether the floating ``hand`` lifts ``body`` with ``T_world_grasp`` (4, 4) and holds it
+    (see :func:`grasp_outcome`)."""
+    return grasp_outcome(bullet, hand, body, T_world_grasp, cfg, support) == "lifted"
+
+
+def _random_rotation(rng: np.random.Generator, max_angle: float) -> np.ndarray:
+    """(3, 3) rotation about a uniform random axis by an angle uniform in [0, max_angle]."""
+    from scipy.spatial.transform import Rotation
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    return Rotation.from_rotvec(axis * rng.random() * max_angle).as_matrix()
+
+
+def jitter_pose(T_world_obj: np.ndarray, center_obj: np.ndarray, rng: np.random.Generator,
+                translation: float, rotation: float) -> np.ndarray:
+    """A perturbed (4, 4) object pose: rotated by at most ``rotation`` rad about the object
+    point ``center_obj`` (3,) and shifted by at most ``translation`` m (uniform in a ball)."""
+    c = T_world_obj[:3, :3] @ center_obj + T_world_obj[:3, 3]
+    R = _random_rotation(rng, rotation)
+    t = rng.normal(size=3)
+    t *= translation * rng.random() ** (1 / 3) / np.linalg.norm(t)
+    J = np.eye(4)
+    J[:3, :3] = R
+    J[:3, 3] = c - R @ c + t
+    return J @ T_world_obj
+
+
+def stable_poses(mesh, center_mass: np.ndarray, max_poses: int = 8,
+                 min_probability: float = 0.01) -> np.ndarray:
+    """Up to ``max_poses`` distinct stable poses of ``mesh`` on the plane z = 0: (K, 4, 4)
+    T_world_mesh, the most probable first, then each the one whose up direction (in the
+    object frame) is farthest from those already chosen (farthest-point selection).
+
+    Poses and probabilities are trimesh's quasi-static analysis of the convex hull about
+    ``center_mass`` (3,); poses less probable than ``min_probability`` are skipped.
+    """
+    import trimesh
+    T, prob = trimesh.poses.compute_stable_poses(mesh.convex_hull, center_mass=center_mass,
+                                                 n_samples=1)
+    order = np.argsort(-np.asarray(prob))
+    order = order[np.asarray(prob)[order] >= min_probability] if prob[order[0]] >= min_probability \
+        else order[:1]
+    T = np.asarray(T)[order]
+    ups = T[:, 2, :3]                          # world +z in the object frame: row 2 of R
+    chosen = [0]
+    while len(chosen) < min(max_poses, len(T)):
+        cos = ups @ ups[chosen].T                                  # (n, chosen)
+        far = np.argmin(cos.max(1))
+        if cos[far].max() > np.cos(np.radians(10)):                # nothing new left
+            break
+        chosen.append(int(far))
+    return T[chosen]
+
+
+class GraspTrialWorld:
+    """One object on a plane and a floating hand, for repeated grasp trials.
+
+    On creation the object is dropped in each of its :func:`stable_poses` from 5 mm above
+    the plane and let settle: ``rest_poses`` (K, 4, 4) T_world_mesh, centred on the origin.
+    """
+
+    def __init__(self, spec: ObjectSpec, cfg: GraspConfig):
+        from sim.robot import FloatingHand
+        self.spec, self.cfg = spec, cfg
+        self.bullet = Bullet(cfg.physics)
+        self.plane = self.bullet.load_urdf(Path(pybullet_data.getDataPath()) / "plane.urdf", fixed=True)
+        far = np.eye(4)
+        far[:3, 3] = (0.0, 0.0, 2.0)
+        self.hand = FloatingHand(self.bullet, far, speed=cfg.hand_speed)
+        self.body = self.bullet.add_mesh_body(spec, far)
+        self.center = self.bullet.mesh_body_frame(spec)[:3, 3]
+        self.rest_poses = self._settled_poses()
+        self._corners = GripperGeometry().corners(MAX_WIDTH).reshape(-1, 3)
+
+    def close(self) -> None:
+        self.bullet.close()
+
+    def __enter__(self) -> "GraspTrialWorld":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _settle(self, max_seconds: float = 2.0) -> None:
+        b = self.bullet
+        for _ in range(int(max_seconds / (10 * b.physics.time_step))):
+            b.step(10)
+            lin, ang = b.velocities([self.body])
+            if np.linalg.norm(lin) < 0.005 and np.linalg.norm(ang) < 0.05:
+                break
+
+    def _settled_poses(self) -> np.ndarray:
+        b = self.bullet
+        poses = []
+        for T in stable_poses(load_mesh(self.spec), self.center, self.cfg.max_rest_poses,
+                              self.cfg.min_rest_probability):
+            T = T.copy()
+            T[2, 3] += 0.005
+            b.set_mesh_pose(self.body, T)
+            self._settle()
+            T = b.get_mesh_pose(self.body)
+            T[:2, 3] -= (T[:3, :3] @ self.center + T[:3, 3])[:2]     # centre of mass over the origin
+            poses.append(T)
+        b.set_mesh_pose(self.body, poses[0])
+        return np.stack(poses)
+
+    def best_rest_pose(self, T_obj_grasp: np.ndarray, clearance: float = 0.002) -> int | None:
+        """Index of the resting pose where the grasp approaches most nearly straight down
+        with the opened hand's boxes ``clearance`` m above the plane; None when there is no
+        such pose within ``max_approach_angle_deg`` of straight down."""
+        T = self.rest_poses @ T_obj_grasp                                   # (K, 4, 4)
+        down = -T[:, 2, 2]                                                  # cos of angle to -z
+        corners = self._corners @ T[:, :3, :3].transpose(0, 2, 1)         # (K, 24, 3)
+        low = corners[..., 2].min(1) + T[:, 2, 3]
+        down[low < clearance] = -np.inf
+        k = int(np.argmax(down))
+        return k if down[k] >= np.cos(np.radians(self.cfg.max_approach_angle_deg)) else None
+
+    def trial(self, T_obj_grasp: np.ndarray, rest: int, rng: np.random.Generator | None = None
+              ) -> str:
+        """One lift trial with the object in resting pose ``rest``; with ``rng`` the hand
+        aims at a jittered object pose (the object itself rests where it is).  The outcome,
+        one of :data:`OUTCOMES`."""
+        T_obj = self.rest_poses[rest]
+        self.bullet.set_mesh_pose(self.body, T_obj)
+        aim = T_obj
+        if rng is not None:
+            aim = jitter_pose(T_obj, self.center, rng, self.cfg.jitter_translation,
+                              np.radians(self.cfg.jitter_rotation_deg))
+        return grasp_outcome(self.bullet, self.hand, self.body, aim @ T_obj_grasp, self.cfg,
+                             support=self.plane)
+
+
+def _object_rng(spec: ObjectSpec, seed: int) -> np.random.Generator:
+    return np.random.default_rng([int(seed), zlib.crc32(spec.name.encode())])
+
+
+def build_grasp_set(spec: ObjectSpec, cfg: GraspConfig | None = None,
+                    rng: np.random.Generator | None = None, progress: bool = False) -> GraspSet:
+    """Sample, filter and verify the grasps of ``spec`` (see the module docstring).
+
+    At most ``cfg.max_simulated`` collision-free candidates (drawn at random) are simulated;
+    each stops at its first failure beyond what ``min_success`` allows.
+    """
+    cfg = cfg or GraspConfig()
+    rng = rng if rng is not None else _object_rng(spec, cfg.seed)
+    t0 = time.perf_counter()
+    mesh = load_mesh(spec)
+    T, widths = sample_antipodal_grasps(mesh, cfg.n_candidates, rng, cfg.max_width,
+                                        cfg.friction_coef, cfg.n_approaches, cfg.min_width)
+    free = filter_collision(T, mesh, width=MAX_WIDTH, approach=cfg.pregrasp_distance,
+                            margin=cfg.collision_margin, seed=int(rng.integers(2**31)))
+    T, widths = T[free], widths[free]
+    stats = {"sampled": int(len(free)), "collision_free": int(free.sum())}
+    allowed = int(np.floor((1 - cfg.min_success) * cfg.trials + 1e-9))
+    kept, scores = [], []
+    simulated = untestable = 0
+    outcomes: dict[str, int] = {}
+    order = rng.permutation(len(T))
+    with GraspTrialWorld(spec, cfg) as world:
+        stats["rest_poses"] = int(len(world.rest_poses))
+        bar = _progress(total=min(cfg.max_simulated, len(T)), desc=spec.name, enabled=progress)
+        for i in order:
+            if simulated >= cfg.max_simulated:
+                break
+            rest = world.best_rest_pose(T[i])
+            if rest is None:
+                untestable += 1
+                continue
+            simulated += 1
+            bar.update(1)
+            wins = fails = 0
+            for _ in range(cfg.trials):
+                outcome = world.trial(T[i], rest, rng)
+                outcomes[outcome] = outcomes.get(outcome, 0) + 1
+                if outcome == "lifted":
+                    wins += 1
+                else:
+                    fails += 1
+                    if fails > allowed:
+                        break
+            if fails <= allowed:
+                kept.append(i)
+                scores.append(wins / cfg.trials)
+        bar.close()
+    idx = np.asarray(kept, int)
+    stats.update(simulated=simulated, untestable=untestable, kept=int(len(idx)), trials=outcomes,
+                 seconds=round(time.perf_counter() - t0, 3))
+    return GraspSet(T_obj_grasp=T[idx].reshape(-1, 4, 4), widths=widths[idx],
+                    scores=np.asarray(scores, float), stats=stats)
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    from tqdm import tqdm
+    return tqdm(total=total, desc=desc, disable=not enabled, leave=False, unit="grasp")
+
+
+# ----------------------------------------------------------------------- cache
+
+def _file_digest(path: Path, h) -> None:
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+
+
+def grasp_cache_path(spec: ObjectSpec, cache_dir: Path | None = None,
+                     cfg: GraspConfig | None = None) -> Path:
+    """``<cache_dir>/grasps/<name>-<key>.npz``: the key hashes the visual and collision mesh
+    files, the scale and mass, and the grasp config."""
+    cfg = cfg or GraspConfig()
+    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    h = hashlib.sha1(f"grasps-v{CACHE_VERSION}".encode())
+    for path in (spec.mesh_path, spec.collision_path):
+        _file_digest(Path(path), h)
+    h.update(json.dumps({"scale": spec.scale, "mass": spec.mass, "cfg": to_dict(cfg)},
+                        sort_keys=True).encode())
+    return cache_dir / "grasps" / f"{spec.name}-{h.hexdigest()[:16]}.npz"
+
+
+def save_grasp_set(grasps: GraspSet, path: Path) -> None:
+    """Write ``grasps`` to ``path`` (.npz) through a temporary file and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}-", suffix=".npz")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, T_obj_grasp=grasps.T_obj_grasp, widths=grasps.widths,
+                     scores=grasps.scores, stats=json.dumps(grasps.stats))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_grasp_set(path: Path) -> GraspSet:
+    """Read a grasp set written by :func:`save_grasp_set`."""
+    with np.load(Path(path)) as z:
+        return GraspSet(T_obj_grasp=z["T_obj_grasp"], widths=z["widths"], scores=z["scores"],
+                        stats=json.loads(str(z["stats"])))
+
+
+def load_or_build_grasps(spec: ObjectSpec, cfg: GraspConfig | None = None,
+                         cache_dir: Path | None = None, progress: bool = False) -> GraspSet:
+    """The cached grasp set of ``spec`` for ``cfg``, built (and cached) when missing."""
+    cfg = cfg or GraspConfig()
+    path = grasp_cache_path(spec, cache_dir, cfg)
+    if path.is_file():
+        return load_grasp_set(path)
+    grasps = build_grasp_set(spec, cfg, _object_rng(spec, cfg.seed), progress=progress)
+    save_grasp_set(grasps, path)
+    return grasps
+
+
+def build_grasp_sets(objects: list[ObjectSpec], cfg: GraspConfig | None = None,
+                     cache_dir: Path | None = None, progress: bool = True, workers: int = 1
+                     ) -> dict[int, GraspSet]:
+    """Grasp sets of every object (cached), keyed by ``obj_id``, with a progress bar.
+
+    ``workers`` > 1 builds the missing sets in that many spawned processes.
+    """
+    from tqdm import tqdm
+    cfg = cfg or GraspConfig()
+    out: dict[int, GraspSet] = {}
+    bar = tqdm(total=len(objects), desc="grasp sets", unit="object", disable=not progress)
+    if workers <= 1:
+        for spec in objects:
+            bar.set_postfix_str(spec.name)
+            out[spec.obj_id] = load_or_build_grasps(spec, cfg, cache_dir)
+            bar.update(1)
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=int(workers), mp_context=ctx) as pool:
+            jobs = {pool.submit(load_or_build_grasps, spec, cfg, cache_dir): spec for spec in objects}
+            for job in as_completed(jobs):
+                out[jobs[job].obj_id] = job.result()
+                bar.update(1)
+    bar.close()
+    return {spec.obj_id: out[spec.obj_id] for spec in objects}
+
+
+# ----------------------------------------------------------------------- picture
+
+def gripper_outline(T: np.ndarray, width: float, gripper: GripperGeometry | None = None
+                    ) -> np.ndarray:
+    """Line segments (5, 2, 3) sketching the open hand at grasp pose ``T`` (4, 4): the two
+    fingers, the bar joining them, and the stem back along the approach."""
+    g = gripper or GripperGeometry()
+    z0, z1 = g.finger_z
+    h = width / 2
+    zb = g.palm_center_z + g.palm_half[2]                      # the palm's front face
+    local = np.array([[[-h, 0, z1], [-h, 0, zb]], [[h, 0, z1], [h, 0, zb]],
+                      [[-h, 0, zb], [h, 0, zb]], [[0, 0, zb], [0, 0, zb - 0.04]],
+                      [[-h, 0, 0], [h, 0, 0]]])
+    return local @ T[:3, :3].T + T[:3, 3]
+
+
+def draw_grasps(mesh, grasps, out_png: str | Path, widths: np.ndarray | None = None,
+                max_grasps: int = 40, n_points: int = 3000, title: str | None = None) -> Path:
+    """Save a 3-D matplotlib picture of surface points of ``mesh`` and the outlines of (up to
+    ``max_grasps`` of) ``grasps`` ((G, 4, 4) or a :class:`GraspSet`); returns the PNG path."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import trimesh
+    if isinstance(grasps, GraspSet):
+        widths = grasps.widths if widths is None else widths
+        grasps = grasps.T_obj_grasp
+    grasps = np.asarray(grasps, float).reshape(-1, 4, 4)[:max_grasps]
+    widths = np.full(len(grasps), MAX_WIDTH) if widths is None else np.asarray(widths)[:max_grasps]
+    pts, _ = trimesh.sample.sample_surface(mesh, n_points, seed=0)
+    fig = plt.figure(figsize=(6, 6), dpi=120)
+    ax = fig.add_subplot(projection="3d")
+    ax.scatter(*pts.T, s=1, c="0.6", alpha=0.5, depthshade=False)
+    colours = plt.cm.viridis(np.linspace(0, 1, max(len(grasps), 1)))
+    for T, w, col in zip(grasps, widths, colours):
+        for seg in gripper_outline(T, max(float(w), 0.01) + 0.01):
+            ax.plot(*seg.T, color=col, lw=1.2)
+    lo, hi = pts.min(0) - 0.08, pts.max(0) + 0.08
+    mid, half = (lo + hi) / 2, (hi - lo).max() / 2
+    ax.set_xlim(mid[0] - half, mid[0] + half)
+    ax.set_ylim(mid[1] - half, mid[1] + half)
+    ax.set_zlim(mid[2] - half, mid[2] + half)
+    ax.set_box_aspect((1, 1, 1))
+    ax.set_title(title or f"{len(grasps)} grasps")
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=out_png.parent, prefix=f".{out_png.stem}-", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp)
+        os.replace(tmp, out_png)
+    finally:
+        plt.close(fig)
+        Path(tmp).unlink(missing_ok=True)
+    return out_png
