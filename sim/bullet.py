@@ -33,6 +33,7 @@ from scipy.spatial.transform import Rotation
 
 from sim.hulls import HullSet, load_hulls
 from sim.objects import ObjectSpec, ObjectSetError
+from sim.quiet import quiet_fds
 
 
 @dataclass(frozen=True)
@@ -144,7 +145,8 @@ class Bullet:
     def __init__(self, physics: PhysicsConfig | None = None, gui: bool = False):
         self.physics = physics or PhysicsConfig()
         self.gui = gui
-        self.client = BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
+        with quiet_fds(1):  # PyBullet prints "argv[0]=" on connect
+            self.client = BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
         self._tmp = tempfile.TemporaryDirectory(prefix="rede_bullet_")
         self._hull_files: dict[tuple, Path] = {}
         self._T_body_mesh: dict[int, np.ndarray] = {}

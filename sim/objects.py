@@ -459,26 +459,10 @@ def write_text_atomic(path: Path, text: str) -> None:
 
 
 def _run_vhacd(src: Path, dst: Path, log_path: Path, resolution: int) -> None:
-    import pybullet
-    with _quiet_stdout():
+    from sim.quiet import import_pybullet, quiet_fds
+    pybullet = import_pybullet()
+    with quiet_fds(1):
         pybullet.vhacd(str(src), str(dst), str(log_path), resolution=int(resolution),
                        maxNumVerticesPerCH=64, depth=10)
 
 
-@contextlib.contextmanager
-def _quiet_stdout():
-    """Silence C-level writes to stdout (V-HACD prints its progress there)."""
-    try:
-        fd = os.dup(1)
-    except OSError:       # no stdout at all
-        yield
-        return
-    sys.stdout.flush()
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 1)
-        yield
-    finally:
-        os.dup2(fd, 1)
-        os.close(fd)
-        os.close(devnull)

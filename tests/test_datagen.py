@@ -94,8 +94,8 @@ def test_silhouette_matches_mask_for_unoccluded_objects(ycb_set):
                 p = model["pts"] / 1000.0 @ g.T_cam_model[:3, :3].T + g.T_cam_model[:3, 3]
                 uv = p[:, :2] / p[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
                 sil = np.zeros(mask.shape, np.uint8)
-                tris = np.round(uv[model["faces"]] * 16).astype(np.int32)
-                cv2.fillPoly(sil, list(tris), 1, lineType=cv2.LINE_8, shift=4)
+                for tri in np.round(uv[model["faces"]] * 16).astype(np.int32):
+                    cv2.fillConvexPoly(sil, tri, 1, shift=4)  # union of the triangles
                 sil = sil.astype(bool)
                 iou = (sil & mask).sum() / max((sil | mask).sum(), 1)
                 assert iou > 0.9, (sid, im_id, g.obj_id, iou)
