@@ -225,3 +225,23 @@ def test_cli_reports_a_bad_checkpoint_in_one_line(root, tmp_path, capsys):
                "--quiet", "--workers", "0"])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and str(bad) in err and len(err.splitlines()) == 1
+
+
+def test_cli_trains_from_a_yaml_config_with_overrides(root, tmp_path):
+    import yaml
+    from sim.config import to_dict
+    cfg_file = tmp_path / "tiny.yaml"
+    cfg_file.write_text(yaml.safe_dump(to_dict(fixtures_rede.tiny_config(
+        epochs=5, max_steps_per_epoch=1, val_fraction=0.34))))
+    out = tmp_path / "run"
+    assert main(["train", "--data", str(root), "--split", fixtures_rede.SPLIT, "--out", str(out),
+                 "--config", str(cfg_file), "--epochs", "2", "--lr", "0.002", "--quiet"]) == 0
+    state = load_checkpoint(out / "last.pt")
+    assert state["epoch"] == 2 and state["step"] == 2
+    assert state["config"]["epochs"] == 2 and state["config"]["lr"] == 0.002
+    assert state["config"]["network"]["cnn_widths"] == [8, 16, 32, 64]
+    assert state["config"]["data"]["crop_size"] == 32
+    assert (out / "best.pt").is_file()
+    # a changed non-resumable option is refused on --resume
+    assert main(["train", "--data", str(root), "--split", fixtures_rede.SPLIT, "--out", str(out),
+                 "--resume", "--lr", "0.01", "--quiet"]) == 2

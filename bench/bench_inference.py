@@ -1,0 +1,174 @@
+"""Time REDE inference per object: preprocessing, network forward pass and DOE pose solver.
+
+For each batch size B (objects of one frame estimated together) it times, median over
+repeats after a warm-up, on synthetic inputs of the checkpoint's (or the light preset's) sizes:
+
+- ``crop``: :func:`rede.data.crop_and_sample` of one object in a 640 x 480 frame;
+- ``network``: :class:`rede.network.REDENet` forward pass on B crops;
+- ``doe``: :func:`rede.doe.estimate_pose` (keypoints, solver bank, candidate residuals,
+  aggregation) on the network's output;
+- ``score``: the pose score of :class:`rede.api.PoseEstimator`;
+
+and prints milliseconds per object and the DOE's share of network + DOE.  Target: network +
+DOE <= 30 ms per object on the CPU.
+
+    python bench/bench_inference.py --batch-sizes 1 16 --threads 2
+    python bench/bench_inference.py --ckpt runs/light/best.pt
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+
+TARGET_MS = 30.0
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _timed(fn, device, repeats: int) -> tuple[float, object]:
+    out = fn()                                    # warm-up
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        t0 = time.perf_counter()
+        out = fn()
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) * 1e3, out
+
+
+def _box_surface(n: int, half, rng: np.random.Generator) -> np.ndarray:
+    p = rng.uniform(-1, 1, (n, 3)) * half
+    axis = rng.integers(0, 3, n)
+    p[np.arange(n), axis] = np.where(rng.random(n) < 0.5, -1.0, 1.0) * half[axis]
+    return p
+
+
+def _estimator(args):
+    from rede.api import EstimatorSettings, PoseEstimator
+    from rede.data import DataConfig
+    from rede.keypoints import ObjectInfo, ObjectTable, model_keypoints
+    from rede.network import NetworkConfig, REDENet
+
+    overrides = {"method": args.method}
+    if args.n_residual_points is not None:
+        overrides["n_residual_points"] = None if args.n_residual_points <= 0 \
+            else args.n_residual_points
+    if args.n_residual_model_points is not None:
+        overrides["n_model_points"] = None if args.n_residual_model_points <= 0 \
+            else args.n_residual_model_points
+    if args.ckpt:
+        return PoseEstimator.from_checkpoint(args.ckpt, device=args.device, **overrides)
+    rng = np.random.default_rng(0)
+    half = np.array([0.05, 0.03, 0.02])
+    objects = {}
+    for obj_id in range(1, args.objects + 1):
+        pts = _box_surface(max(4096, args.model_points), half, rng)
+        objects[obj_id] = ObjectInfo(obj_id, pts[:args.model_points].astype(np.float32),
+                                     model_keypoints(pts).astype(np.float32),
+                                     float(2 * np.linalg.norm(half)), False,
+                                     np.zeros((0, 4, 4), np.float32), ())
+    torch.manual_seed(0)
+    net = REDENet(NetworkConfig(preset=args.preset, n_objects=args.objects))
+    data = DataConfig(num_points=args.num_points, crop_size=args.crop_size,
+                      n_model_points=args.model_points)
+    return PoseEstimator(net, ObjectTable(objects), data, EstimatorSettings(**overrides),
+                         args.device)
+
+
+def _frame(rng: np.random.Generator, H: int = 480, W: int = 640):
+    rgb = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
+    depth = np.full((H, W), 0.7, np.float32) + rng.normal(0, 0.002, (H, W)).astype(np.float32)
+    v, u = np.mgrid[0:H, 0:W]
+    mask = (u - 320) ** 2 + (v - 240) ** 2 < 60 ** 2
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    return rgb, depth, mask, K
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 16], metavar="B")
+    p.add_argument("--ckpt", help="time this checkpoint (default: an untrained network)")
+    p.add_argument("--preset", default="light", help="network preset without --ckpt")
+    p.add_argument("--objects", type=int, default=21, help="object heads without --ckpt")
+    p.add_argument("--num-points", type=int, default=500, help="points per object (N)")
+    p.add_argument("--crop-size", type=int, default=128, help="crop side, pixels")
+    p.add_argument("--model-points", type=int, default=500, help="model points per object (M)")
+    p.add_argument("--method", choices=("doe", "svd", "ransac"), default="doe")
+    p.add_argument("--n-residual-points", type=int, default=None,
+                   help="scene points scoring the DOE candidates (0: all; default: the "
+                        "estimator's setting)")
+    p.add_argument("--n-residual-model-points", type=int, default=None,
+                   help="model points scoring the DOE candidates (0: all)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--repeats", type=int, default=5)
+    args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+
+    from rede.api import predict_pose
+    from rede.data import crop_and_sample
+    from rede.doe import estimate_pose
+
+    est = _estimator(args)
+    est.model.eval()
+    cfg, s = est.data_cfg, est.settings
+    rng = np.random.default_rng(0)
+    rgb, depth, mask, K = _frame(rng)
+    crop_ms, crop = _timed(lambda: crop_and_sample(rgb, depth, mask, K, cfg,
+                                                   np.random.default_rng(0)), device,
+                           args.repeats)
+    print(f"device {device}, {torch.get_num_threads()} threads, preset "
+          f"{est.model.cfg.preset}, N={cfg.num_points} points, {cfg.crop_size} px crops, "
+          f"M={est._mp.shape[1]} model points, method {s.method}, residual subsets "
+          f"{s.n_residual_points} scene / {s.n_model_points} model points; "
+          f"median of {args.repeats}")
+    print(f"crop_and_sample (640x480 frame, 120 px object): {crop_ms:.2f} ms per object")
+    print(f"{'B':>3} | {'network':>9} {'doe':>9} {'score':>9} | {'net+doe':>9} "
+          f"{'ms/obj':>8} {'doe %':>6} | target <= {TARGET_MS:.0f} ms/obj")
+    print("-" * 78)
+    ids = est.obj_ids
+    for B in args.batch_sizes:
+        obj = torch.tensor([ids[i % len(ids)] for i in range(B)])
+        batch = {"rgb": torch.from_numpy(np.stack([crop["rgb"]] * B)).to(device),
+                 "points": torch.from_numpy(np.stack([crop["points"]] * B)).to(device),
+                 "choose": torch.from_numpy(np.stack([crop["choose"]] * B)).to(device),
+                 "obj_id": obj}
+        idx = est.head_index(obj)
+        kps, mp = est._kps[idx], est._mp[idx]
+        with torch.no_grad():
+            net_ms, out = _timed(lambda: est.model(batch["rgb"], batch["points"],
+                                                   batch["choose"], idx), device, args.repeats)
+
+            def doe():
+                g = torch.Generator(device).manual_seed(0)
+                return estimate_pose(batch["points"], out["offsets"], out["conf"], kps, mp,
+                                     temperature=s.temperature, doe_keypoints=s.doe_keypoints,
+                                     method=s.method, n_residual_points=s.n_residual_points,
+                                     n_model_points=s.n_model_points, generator=g)
+
+            doe_ms, pose = _timed(doe, device, args.repeats)
+            score_ms, _ = _timed(lambda: est.score(batch, pose), device, args.repeats)
+            total_ms, _ = _timed(lambda: predict_pose(
+                est.model, batch["rgb"], batch["points"], batch["choose"], idx, kps, mp, s,
+                torch.Generator(device).manual_seed(0)), device, args.repeats)
+        per_obj = total_ms / B
+        flag = "ok" if per_obj <= TARGET_MS else "over"
+        print(f"{B:>3} | {net_ms:>9.2f} {doe_ms:>9.2f} {score_ms:>9.2f} | {total_ms:>9.2f} "
+              f"{per_obj:>8.2f} {100 * doe_ms / (net_ms + doe_ms):>5.1f}% | {flag}")
+    print("(columns: ms per call of B objects; ms/obj = network + DOE per object)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
