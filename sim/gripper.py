@@ -154,7 +154,7 @@ class PandaFingers:
         return np.array([self.client.getJointState(self.body, j)[0] for j in self.joints])
 
     def width(self) -> float:
-        """Distance between the two finger pads, m."""
+        """Opening, m: the sum of the two finger joint positions."""
         return float(self.positions().sum())
 
     def reset(self, width: float) -> None:

@@ -179,14 +179,15 @@ class _Robot:
                  rot_tol: float = np.radians(2.0)) -> bool:
         """Move the TCP along a straight line (slerp in rotation) to ``T_world_tcp``
         (4, 4) at the robot's speed, stepping the simulation; then wait until within ``tol``
-        m / ``rot_tol`` rad.  False when that took more than ``max_steps`` steps."""
+        m / ``rot_tol`` rad.  False when not there within ``max_steps`` steps (blocked, out
+        of reach, or a path longer than ``max_steps`` steps at that speed)."""
         T_goal = np.asarray(T_world_tcp, float)
         T0 = self.tcp_pose()
         dt, dr = pose_error(T0, T_goal)
         n = max(1, int(np.ceil(max(dt / (self.speed * self.dt), dr / (self.angular_speed * self.dt)))))
         steps = 0
-        path, quats = interpolate_poses(T0, T_goal, min(n, max_steps))
-        for T, q in zip(path, quats):
+        path, quats = interpolate_poses(T0, T_goal, n)
+        for T, q in zip(path[:max_steps], quats[:max_steps]):
             self._command(T, q)
             self._step()
             steps += 1
@@ -209,7 +210,8 @@ class _Robot:
         return self.fingers.close(force)
 
     def grasp_width(self) -> float:
-        """Distance between the finger pads, m."""
+        """Opening of the fingers, m: the sum of the two finger joint positions (PyBullet's
+        contact surfaces of the pads sit about 1 mm inside it on each side)."""
         return self.fingers.width()
 
     def in_contact_with(self, body_id: int) -> bool:
