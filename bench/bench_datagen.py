@@ -13,7 +13,6 @@ Targets (issue 2): >= 5 frames/s end to end with 2 workers on a 2-core CPU, and 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import tempfile
 import time
@@ -27,6 +26,7 @@ import numpy as np
 def _render_only(args):
     objects, cfg, scene_ids = args
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    os.environ.setdefault("LP_NUM_THREADS", "1")  # as rede datagen's parallel workers
     from datagen.generate import _renderer, plan_scene, scene_seeds
 
     plans = [plan_scene(objects, cfg, i) for i in scene_ids]  # physics: not timed

@@ -84,8 +84,10 @@ def resolve_objects(cfg: DatagenConfig):
     return objects
 
 
-def _work(objects, cfg, scene_id):  # top-level so that process pools can pickle it
+def _work(objects, cfg, scene_id, parallel: bool = False):  # top-level: pools pickle it
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    if parallel:  # one llvmpipe render thread per worker: the workers already fill the cores
+        os.environ.setdefault("LP_NUM_THREADS", "1")
     return generate_scene_folder(objects, cfg, scene_id)
 
 
@@ -117,7 +119,7 @@ def run_datagen(cfg: DatagenConfig, progress: bool = True) -> dict:
         else:
             with ProcessPoolExecutor(max_workers=min(cfg.workers, len(todo)),
                                      mp_context=get_context("spawn")) as pool:
-                futures = [pool.submit(_work, objects, cfg, i) for i in todo]
+                futures = [pool.submit(_work, objects, cfg, i, True) for i in todo]
                 for fut in as_completed(futures):
                     done(fut.result())
     finally:
@@ -141,7 +143,7 @@ def _run_ray(objects, cfg, todo, done) -> None:
         ray.init(num_cpus=cfg.workers, include_dashboard=False, log_to_driver=False)
     task = ray.remote(num_cpus=1)(_work)
     objects_ref, cfg_ref = ray.put(objects), ray.put(cfg)
-    pending = [task.remote(objects_ref, cfg_ref, i) for i in todo]
+    pending = [task.remote(objects_ref, cfg_ref, i, True) for i in todo]
     while pending:
         ready, pending = ray.wait(pending, num_returns=1)
         for r in ready:
