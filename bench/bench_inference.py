@@ -130,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
                            args.repeats)
     print(f"device {device}, {torch.get_num_threads()} threads, preset "
           f"{est.model.cfg.preset}, N={cfg.num_points} points, {cfg.crop_size} px crops, "
-          f"M={est._mp.shape[1]} model points, method {s.method}, residual subsets "
+          f"M={est.model_points(torch.tensor(est.obj_ids[:1])).shape[1]} model points, method {s.method}, residual subsets "
           f"{s.n_residual_points} scene / {s.n_model_points} model points; "
           f"median of {args.repeats}")
     print(f"crop_and_sample (640x480 frame, 120 px object): {crop_ms:.2f} ms per object")
@@ -145,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
                  "choose": torch.from_numpy(np.stack([crop["choose"]] * B)).to(device),
                  "obj_id": obj}
         idx = est.head_index(obj)
-        kps, mp = est._kps[idx], est._mp[idx]
+        kps, mp = est.keypoints(obj), est.model_points(obj)
         with torch.no_grad():
             net_ms, out = _timed(lambda: est.model(batch["rgb"], batch["points"],
                                                    batch["choose"], idx), device, args.repeats)

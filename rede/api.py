@@ -224,6 +224,10 @@ class PoseEstimator:
         """(B,) obj_ids -> (B, M, 3) model points (model frame, metres) on the device."""
         return self._mp[self.head_index(torch.as_tensor(obj_id))]
 
+    def keypoints(self, obj_id: Tensor) -> Tensor:
+        """(B,) obj_ids -> (B, K, 3) model keypoints (model frame, metres) on the device."""
+        return self._kps[self.head_index(torch.as_tensor(obj_id))]
+
     def score(self, batch: dict, est: PoseEstimate) -> Tensor:
         """(B,) scores in (0, 1] of ``est`` on ``batch`` (see the module docstring)."""
         idx = self.head_index(torch.as_tensor(batch["obj_id"]))

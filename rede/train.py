@@ -332,7 +332,6 @@ def train(cfg: TrainConfig, data_root: str | Path, split: str, out_dir: str | Pa
     epoch's checkpoint is written.  Returns {"history": [per-epoch rows], "last": Path,
     "best": Path or None, "best_metric": float or None, "step": int, "epochs_run": int}.
     """
-    import numpy as np
     import torch
     import yaml
     from torch.utils.data import DataLoader

@@ -15,8 +15,8 @@ from rede.evaluate import evaluate
 from rede.keypoints import load_object_table
 from rede.network import NetworkConfig, REDENet
 from rede.train import SceneSubset, TrainConfig, learning_rate, split_scenes, train
-from sim.config import ConfigError, build_config
 from rede.data import BOPFrameSource
+from sim.config import ConfigError, build_config
 
 
 @pytest.fixture(autouse=True, scope="module")
