@@ -40,6 +40,14 @@ def hand_T_tcp() -> np.ndarray:
     return T
 
 
+def flip_fingers(T: np.ndarray) -> np.ndarray:
+    """The finger-swapped twin of grasp pose(s) ``T`` (..., 4, 4): turned half a turn about
+    the approach axis z (x and y negated), the same grasp for a parallel-jaw hand."""
+    out = np.array(T, float)
+    out[..., :3, 0:2] *= -1
+    return out
+
+
 # ----------------------------------------------------------------------- geometry (pure)
 
 @dataclass(frozen=True)

@@ -26,7 +26,8 @@ import pybullet
 from scipy.spatial.transform import Rotation, Slerp
 
 from sim.bullet import invert_rigid, matrix_to_pose, pose_to_matrix
-from sim.gripper import MAX_WIDTH, PANDA_DIR, PandaFingers, floating_hand_urdf, hand_T_tcp
+from sim.gripper import (MAX_WIDTH, PANDA_DIR, PandaFingers, flip_fingers, floating_hand_urdf,
+                         hand_T_tcp)
 
 PANDA_READY = (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)   # rad, the usual "ready" pose
 
@@ -271,20 +272,22 @@ class FloatingHand(_Robot):
 class PandaArm(_Robot):
     """The Franka Panda arm from pybullet_data on a fixed base at ``base_pose`` (4, 4).
 
-    The default base stands 0.6 m behind the world origin (the tray centre), facing +x.
-    Every waypoint of the straight-line path is solved by :class:`PandaKinematics`
-    (warm-started from the previous solution, null space pulled to ``rest_pose``); the 7
-    joints are position-controlled within their URDF velocity and effort limits.
+    The default base stands 0.5 m behind the world origin (the tray centre), facing +x:
+    top-down grasps reach the whole 0.4 x 0.4 m middle of the tray.  Every waypoint of the
+    straight-line path is solved by :class:`PandaKinematics` (warm-started from the previous
+    solution, at most ``ik_iterations`` per control step, null space pulled to
+    ``rest_pose``); the 7 joints are position-controlled within their URDF velocity and
+    effort limits.
     """
 
     def __init__(self, sim, base_pose: np.ndarray | None = None,
                  rest_pose: tuple[float, ...] = PANDA_READY, speed: float = 0.25,
-                 angular_speed: float = 1.0):
+                 angular_speed: float = 1.0, ik_iterations: int = 10):
         super().__init__(sim, speed, angular_speed)
         c = self.client
         if base_pose is None:
             base_pose = np.eye(4)
-            base_pose[0, 3] = -0.6
+            base_pose[0, 3] = -0.5
         self.base_pose = np.asarray(base_pose, float)
         self._T_base_world = invert_rigid(self.base_pose)
         pos, quat = matrix_to_pose(self.base_pose)
@@ -299,6 +302,7 @@ class PandaArm(_Robot):
         self.rest_pose = tuple(rest_pose)
         finger_joints = tuple(i[0] for i in infos if i[2] == pybullet.JOINT_PRISMATIC)
         self.fingers = PandaFingers(c, self.body, finger_joints, self._step, self.dt)
+        self.ik_iterations = int(ik_iterations)
         self._q_cmd = np.asarray(rest_pose, float)
         self.reset(self.rest_pose)
 
@@ -320,12 +324,34 @@ class PandaArm(_Robot):
         s = self.client.getLinkState(self.body, self._hand, computeForwardKinematics=1)
         return self._pose(s[4], s[5]) @ self._T_hand_tcp
 
-    def inverse_kinematics(self, T_world_tcp: np.ndarray, q_seed: np.ndarray | None = None
-                           ) -> tuple[np.ndarray, float]:
+    def inverse_kinematics(self, T_world_tcp: np.ndarray, q_seed: np.ndarray | None = None,
+                           max_iterations: int = 100) -> tuple[np.ndarray, float]:
         """(7,) joint positions putting the TCP at ``T_world_tcp`` (4, 4), and the residual
-        (m); seeded with ``q_seed`` (default: the current joint state)."""
+        (m, plus 0.1 m per rad); seeded with ``q_seed`` (default: the current joint state)."""
         seed = self.joint_positions() if q_seed is None else q_seed
-        return self.kinematics.inverse(self._T_base_world @ np.asarray(T_world_tcp, float), seed)
+        return self.kinematics.inverse(self._T_base_world @ np.asarray(T_world_tcp, float), seed,
+                                       max_iterations=max_iterations)
+
+    def solve(self, T_world_tcp: np.ndarray, allow_flip: bool = True
+              ) -> tuple[np.ndarray, np.ndarray, float]:
+        """The goal the arm would move to for ``T_world_tcp``: (T_goal (4, 4), joint positions
+        (7,), IK residual).  With ``allow_flip`` the finger-swapped twin of the pose (turned
+        half a turn about the approach axis, the same grasp for a parallel-jaw hand) is
+        taken when IK fits it better or needs less joint motion."""
+        T = np.asarray(T_world_tcp, float)
+        q_now = self.joint_positions()
+        best = None
+        for goal in ((T, flip_fingers(T)) if allow_flip else (T,)):
+            q, err = self.inverse_kinematics(goal, q_now)
+            key = (round(err, 3), float(np.abs(q - q_now).sum()))
+            if best is None or key < best[0]:
+                best = (key, goal, q, err)
+        return best[1], best[2], best[3]
+
+    def can_reach(self, T_world_tcp: np.ndarray, tol: float = 0.005,
+                  allow_flip: bool = True) -> bool:
+        """Whether IK puts the TCP within ``tol`` of ``T_world_tcp`` (or its twin)."""
+        return self.solve(T_world_tcp, allow_flip)[2] <= tol
 
     def _drive(self, q: np.ndarray) -> None:
         self._q_cmd = np.asarray(q, float)
@@ -335,11 +361,14 @@ class PandaArm(_Robot):
                                               maxVelocity=self._max_vel[j])
 
     def move_tcp(self, T_world_tcp: np.ndarray, max_steps: int = 1000, tol: float = 0.002,
-                 rot_tol: float = np.radians(2.0)) -> bool:
+                 rot_tol: float = np.radians(2.0), allow_flip: bool = False) -> bool:
+        """Move the TCP along a straight line (slerp in rotation) to ``T_world_tcp``
+        (4, 4) at the arm's speed, stepping the simulation; then wait until within ``tol``
+        m / ``rot_tol`` rad.  False when not there within ``max_steps`` steps.  With
+        ``allow_flip`` the goal may be the finger-swapped twin (see :meth:`solve`)."""
+        goal = self.solve(T_world_tcp, True)[0] if allow_flip else T_world_tcp
         self._q_cmd = self.joint_positions()
-        return super().move_tcp(T_world_tcp, max_steps, tol, rot_tol)
-
-    move_tcp.__doc__ = _Robot.move_tcp.__doc__
+        return super().move_tcp(goal, max_steps, tol, rot_tol)
 
     def _command(self, T_world_tcp: np.ndarray, quat: np.ndarray) -> None:
-        self._drive(self.inverse_kinematics(T_world_tcp, self._q_cmd)[0])
+        self._drive(self.inverse_kinematics(T_world_tcp, self._q_cmd, self.ik_iterations)[0])

@@ -5,7 +5,7 @@ import pybullet_data
 import pytest
 
 from sim.bullet import Bullet
-from sim.gripper import MAX_WIDTH, GripperGeometry, hand_T_tcp, points_in_boxes
+from sim.gripper import MAX_WIDTH, GripperGeometry, flip_fingers, hand_T_tcp, points_in_boxes
 from sim.robot import FloatingHand, PandaArm, PandaKinematics, PANDA_READY, pose_error
 
 
@@ -80,6 +80,31 @@ def test_arm_reaches_ik_target(sim, target):
     sim.step(60)
     dt, dr = pose_error(arm.tcp_pose(), T)
     assert dt < 0.01 and dr < np.radians(3)
+
+
+def test_arm_takes_the_finger_swapped_twin_when_allowed(sim):
+    arm = PandaArm(sim)
+    T = top_down(0.0, 0.2, 0.04, yaw=2.5)     # the flange would need ~3.3 rad on joint 7
+    assert arm.can_reach(T) and not arm.can_reach(T, allow_flip=False, tol=1e-3)
+    assert arm.move_tcp(T, max_steps=1500, tol=0.005, allow_flip=True)
+    reached = arm.tcp_pose()
+    assert min(pose_error(reached, T)[1], pose_error(reached, flip_fingers(T))[1]) < np.radians(3)
+    assert np.allclose(reached[:3, 2], T[:3, 2], atol=0.05)        # same approach axis
+    far = top_down(0.9, 0.0, 0.04)
+    assert not arm.can_reach(far)
+
+
+def test_arm_picks_a_box_from_the_plane(sim):
+    box = _box(sim, (0.025, 0.05, 0.04), (0.1, 0.05, 0.04), mass=0.4)
+    sim.step(60)
+    arm = PandaArm(sim)
+    assert arm.move_tcp(top_down(0.1, 0.05, 0.2), max_steps=1500, allow_flip=True)
+    assert arm.move_tcp(top_down(0.1, 0.05, 0.05), max_steps=600, allow_flip=True)
+    assert arm.close(40.0) == pytest.approx(0.05, abs=4e-3)          # the box is 5 cm across
+    assert arm.move_tcp(top_down(0.1, 0.05, 0.25), max_steps=1500, allow_flip=True)
+    sim.step(120)
+    assert sim.positions([box])[0, 2] == pytest.approx(0.24, abs=0.01)
+    assert arm.fingers_in_contact_with(box) == (True, True)
 
 
 def test_kinematics_round_trip():
