@@ -25,6 +25,16 @@ from ``(seed, epoch)``, the samples from :class:`rede.data.PoseDataset`'s per-it
 with the same weights as an uninterrupted one.  The configuration must be the stored one;
 only ``epochs``, ``num_workers``, ``device``, ``log_every`` and ``tensorboard`` may change.
 
+Several processes (``torchrun --nproc_per_node=N -m rede.cli train ...``): each process
+trains a ``DistributedDataParallel`` replica on ``batch_size / N`` samples per step (the
+configured ``batch_size`` is the global batch, so a configuration means the same run whatever
+``N``); :class:`rede.distributed.ShardSampler` deals each epoch's shuffled order out to the
+processes so that a step sees the same samples as in one process.  Rank 0 alone prints,
+logs and writes the run folder; epoch losses are averaged over the processes and validation
+is split between them (:mod:`rede.distributed`).  ``amp`` turns on mixed precision on CUDA
+(``torch.autocast`` around the network, bf16 or fp16 with a ``GradScaler``; the DOE and the
+loss stay in float32); it is ignored on the CPU.
+
 This module imports torch lazily: ``add_arguments`` (the ``rede`` CLI) stays cheap.
 """
 from __future__ import annotations
@@ -44,11 +54,15 @@ from sim.errors import UserError
 
 LR_SCHEDULES = ("cosine", "step", "constant")
 #: Fields that may differ between a run and its ``--resume``.
-RESUMABLE_CHANGES = ("epochs", "num_workers", "device", "log_every", "tensorboard")
+RESUMABLE_CHANGES = ("epochs", "num_workers", "device", "log_every", "tensorboard",
+                     "dist_backend", "amp", "amp_dtype", "sync_batchnorm")
 LOG_FIELDS = ("epoch", "step", "kind", "lr", "loss", "offset", "pose", "trans", "rot",
               "skipped", "val_adds_auc", "val_add_s_auc", "val_adds_below_2cm",
               "val_add_s_below_01d", "val_count", "seconds")
 VAL_KEYS = ("adds_auc", "add_s_auc", "adds_below_2cm", "add_s_below_01d")
+LOSS_KEYS = ("loss", "offset", "pose", "trans", "rot")
+AMP_DTYPES = ("bf16", "fp16")
+DIST_BACKENDS = ("auto", "gloo", "nccl")
 
 
 def _section(module: str, name: str):
@@ -69,7 +83,8 @@ def _factory(module: str, name: str) -> Callable:
 class TrainOptions:
     """The scalar options of the train stage (the ``rede train`` flags)."""
     epochs: int = field(default=30, metadata={"help": "training epochs"})
-    batch_size: int = field(default=16, metadata={"help": "samples per step"})
+    batch_size: int = field(default=16, metadata={
+        "help": "samples per step, over all processes under torchrun (each takes an equal share)"})
     lr: float = field(default=1e-3, metadata={"help": "Adam learning rate"})
     weight_decay: float = field(default=0.0, metadata={"help": "Adam weight decay"})
     lr_schedule: str = field(default="cosine", metadata={
@@ -102,6 +117,15 @@ class TrainOptions:
     log_every: int = field(default=10, metadata={"help": "log.csv row every N steps"})
     tensorboard: bool = field(default=False, metadata={
         "help": "also write TensorBoard events (when tensorboard is installed)"})
+    amp: bool = field(default=False, metadata={
+        "help": "mixed precision on CUDA (autocast; ignored on the CPU)"})
+    amp_dtype: str = field(default="bf16", metadata={
+        "help": "autocast dtype: bf16, or fp16 with a GradScaler", "choices": AMP_DTYPES})
+    dist_backend: str = field(default="auto", metadata={
+        "help": "torch.distributed backend under torchrun (auto: nccl on CUDA, gloo on the CPU)",
+        "choices": DIST_BACKENDS})
+    sync_batchnorm: bool = field(default=True, metadata={
+        "help": "under torchrun on CUDA, BatchNorm statistics over the global batch"})
 
     def __post_init__(self):
         if self.lr_schedule not in LR_SCHEDULES:
@@ -118,6 +142,11 @@ class TrainOptions:
             raise ConfigError("num_workers and pose_loss_start_epoch must be >= 0")
         if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
             raise ConfigError(f"device must be auto, cpu or cuda[:N], got {self.device!r}")
+        if self.amp_dtype not in AMP_DTYPES:
+            raise ConfigError(f"amp_dtype must be one of {AMP_DTYPES}, got {self.amp_dtype!r}")
+        if self.dist_backend not in DIST_BACKENDS:
+            raise ConfigError(f"dist_backend must be one of {DIST_BACKENDS}, "
+                              f"got {self.dist_backend!r}")
 
 
 @dataclass
@@ -144,12 +173,13 @@ def learning_rate(cfg: TrainOptions, epoch: int) -> float:
     return cfg.lr
 
 
-def epoch_seed(seed: int, epoch: int, stream: int = 0) -> int:
-    """A 63-bit seed for ``(seed, epoch, stream)`` (stream 0: shuffling, 1: DOE, 2: torch)."""
+def epoch_seed(seed: int, epoch: int, stream: int = 0, rank: int = 0) -> int:
+    """A 63-bit seed for ``(seed, epoch, stream)`` (stream 0: shuffling, 1: DOE, 2: torch);
+    processes of rank > 0 of a distributed run get their own streams 1 and 2."""
     import numpy as np
 
-    return int(np.random.SeedSequence([seed, epoch, stream]).generate_state(1, np.uint64)[0]
-               >> np.uint64(1))
+    keys = [seed, epoch, stream] + ([rank] if rank else [])
+    return int(np.random.SeedSequence(keys).generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 
 # --------------------------------------------------------------------------- data
@@ -302,6 +332,8 @@ def resolve_device(name: str):
 def check_resume_config(cfg: TrainConfig, stored: dict, path: Path) -> None:
     """ConfigError naming the fields where ``cfg`` differs from a checkpoint's config."""
     now = to_dict(cfg)
+    # options added since the checkpoint was written take their defaults
+    stored = {**{k: v for k, v in to_dict(TrainOptions()).items() if k not in stored}, **stored}
     diff = sorted(k for k in set(now) | set(stored)
                   if k not in RESUMABLE_CHANGES and now.get(k) != stored.get(k))
     if diff:
@@ -311,13 +343,26 @@ def check_resume_config(cfg: TrainConfig, stored: dict, path: Path) -> None:
 
 
 def validate(estimator, val_ds, max_samples: int, batch_size: int, num_workers: int,
-             progress: bool) -> dict:
+             progress: bool, dist=None) -> dict:
     """Mean-over-objects validation metrics {adds_auc, add_s_auc, adds_below_2cm,
-    add_s_below_01d, count} on at most ``max_samples`` evenly spread samples."""
+    add_s_below_01d, count} on at most ``max_samples`` evenly spread samples.
+
+    ``dist``: a :class:`rede.distributed.Dist`; each process estimates every N-th sample and
+    the per-sample results are gathered, so that every process returns the same metrics.
+    """
+    import numpy as np
+
     from rede.evaluate import evenly_spaced, run_estimator, summarize
 
-    samples = run_estimator(estimator, val_ds, evenly_spaced(len(val_ds), max_samples),
-                            batch_size, num_workers, progress, desc="validate")
+    indices = evenly_spaced(len(val_ds), max_samples)
+    if dist is None or not dist.enabled:
+        samples = run_estimator(estimator, val_ds, indices, batch_size, num_workers, progress,
+                                desc="validate")
+    else:
+        mine = run_estimator(estimator, val_ds, indices[dist.rank::dist.world_size],
+                             batch_size, num_workers, progress, desc="validate")
+        parts = dist.all_gather_object(mine)
+        samples = {k: np.concatenate([part[k] for part in parts]) for k in mine}
     mean = summarize(samples)["mean"]
     return {**{k: float(mean[k]) for k in VAL_KEYS}, "count": int(mean["count"])}
 
@@ -329,9 +374,44 @@ def train(cfg: TrainConfig, data_root: str | Path, split: str, out_dir: str | Pa
 
     ``resume``: continue from ``out_dir/last.pt`` (from scratch when there is none); without
     it an existing ``last.pt`` is an error.  ``on_epoch_end(epoch, row)`` is called after each
-    epoch's checkpoint is written.  Returns {"history": [per-epoch rows], "last": Path,
-    "best": Path or None, "best_metric": float or None, "step": int, "epochs_run": int}.
+    epoch's checkpoint is written (in every process).  Returns {"history": [per-epoch rows],
+    "last": Path, "best": Path or None, "best_metric": float or None, "step": int,
+    "epochs_run": int, "rank": this process's rank (0 without torchrun)}.
+
+    Under torchrun (``RANK`` / ``WORLD_SIZE`` / ``LOCAL_RANK`` set) the process group is
+    initialised here (:func:`rede.distributed.process_group`) and the model is trained with
+    ``DistributedDataParallel`` (see the module docstring).
     """
+    from rede.distributed import process_group
+
+    with process_group(cfg.dist_backend, cfg.device) as dist:
+        return _train(cfg, Path(data_root), split, Path(out_dir), progress, resume,
+                      on_epoch_end, dist)
+
+
+def local_batch_size(batch_size: int, world_size: int) -> int:
+    """Each process's share of the global ``batch_size`` (ConfigError unless it divides)."""
+    if batch_size % world_size:
+        raise ConfigError(f"batch_size {batch_size} is the global batch: it must be a "
+                          f"multiple of the number of processes, {world_size}")
+    return batch_size // world_size
+
+
+def _amp(cfg: TrainConfig, device):
+    """-> (autocast dtype or None, GradScaler or None) for ``cfg.amp`` on ``device``."""
+    import torch
+
+    if not cfg.amp or device.type != "cuda":
+        return None, None
+    if cfg.amp_dtype == "bf16":
+        if not torch.cuda.is_bf16_supported():
+            raise ConfigError("amp_dtype bf16 is not supported by this GPU; use --amp-dtype fp16")
+        return torch.bfloat16, None
+    return torch.float16, torch.amp.GradScaler("cuda")
+
+
+def _train(cfg: TrainConfig, data_root: Path, split: str, out_dir: Path, progress: bool,
+           resume: bool, on_epoch_end, dist) -> dict:
     import torch
     import yaml
     from torch.utils.data import DataLoader
@@ -340,11 +420,13 @@ def train(cfg: TrainConfig, data_root: str | Path, split: str, out_dir: str | Pa
     from rede.api import EstimatorSettings, PoseEstimator, predict_pose
     from rede.checkpoint import load_checkpoint, save_checkpoint
     from rede.data import worker_init_fn
+    from rede.distributed import ShardSampler, unwrap
     from rede.loss import rede_loss
     from rede.network import REDENet
     from datagen.bop import atomic_write_bytes
 
-    data_root, out_dir = Path(data_root), Path(out_dir)
+    main = dist.is_main
+    progress = progress and main
     last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
     state = None
     if resume and last_path.is_file():
@@ -352,7 +434,8 @@ def train(cfg: TrainConfig, data_root: str | Path, split: str, out_dir: str | Pa
     elif last_path.exists() and not resume:
         raise UserError(f"{last_path} exists: pass --resume to continue that run, or choose "
                         f"another --out")
-    device = resolve_device(cfg.device)
+    local_batch = local_batch_size(cfg.batch_size, dist.world_size)
+    device = dist.device
 
     objects, train_ds, val_ds, val_desc = build_datasets(cfg, data_root, split)
     K = cfg.data.n_fps_keypoints + 1
@@ -360,61 +443,91 @@ def train(cfg: TrainConfig, data_root: str | Path, split: str, out_dir: str | Pa
         cfg.network, n_objects=len(objects), num_keypoints=K))
     if state is not None:
         check_resume_config(cfg, state["config"], last_path)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out_dir / "config.yaml",
-                       yaml.safe_dump(to_dict(cfg), sort_keys=False).encode())
+    amp_dtype, scaler = _amp(cfg, device)
+    if main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(out_dir / "config.yaml",
+                           yaml.safe_dump(to_dict(cfg), sort_keys=False).encode())
 
     torch.manual_seed(cfg.seed)
     model = REDENet(cfg.network).to(device)
+    if state is not None:
+        model.load_state_dict(state["model"])
+    net = dist.wrap(model, cfg.sync_batchnorm)     # model itself in one process
+    model = unwrap(net)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start_epoch, step, history = 0, 0, []
     if state is not None:
-        model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         start_epoch, step, history = int(state["epoch"]), int(state["step"]), state["history"]
+        if scaler is not None and "grad_scaler" in (state.get("extra") or {}):
+            scaler.load_state_dict(state["extra"]["grad_scaler"])
     val_hist = [h["val_add_s_auc"] for h in history if h.get("val_add_s_auc") is not None]
     best_metric = max(val_hist) if val_hist else None
+
+    def forward(*args):
+        """The network under autocast; outputs back in float32 for the DOE and the loss."""
+        with torch.autocast(device.type, dtype=amp_dtype):
+            out = net(*args)
+        return {k: v.float() if v.is_floating_point() else v for k, v in out.items()}
 
     settings = EstimatorSettings(method="doe", temperature=cfg.temperature,
                                  n_residual_points=cfg.n_residual_points,
                                  n_model_points=cfg.n_residual_model_points, seed=cfg.seed)
     estimator = PoseEstimator(model, objects, cfg.data, settings, device)
     sym_T, sym_mask = symmetry_tables(objects, device)
-    log = RunLog(out_dir / "log.csv", start_epoch if state is not None else 0, cfg.tensorboard)
+    log = RunLog(out_dir / "log.csv", start_epoch if state is not None else 0,
+                 cfg.tensorboard) if main else None
+    sampler = None if not dist.enabled else ShardSampler(
+        train_ds, dist.world_size, dist.rank, lambda e: epoch_seed(cfg.seed, e, 0))
     if progress:
+        procs = f", {dist.world_size} processes ({dist.backend})" if dist.enabled else ""
         print(f"training on {len(train_ds)} samples of {data_root / split}, {val_desc} "
               f"({0 if val_ds is None else len(val_ds)} samples), {len(objects)} objects, "
-              f"device {device}, epochs {start_epoch + 1}..{cfg.epochs}")
+              f"device {device}{procs}, epochs {start_epoch + 1}..{cfg.epochs}")
     config_dict = to_dict(cfg)
+
+    def mean_over_processes(sums: dict, count: int) -> dict:
+        total = dist.all_reduce_sum([sums[k] for k in LOSS_KEYS])
+        n = count * dist.world_size
+        return {k: (v / n if n else float("nan")) for k, v in zip(LOSS_KEYS, total)}
+
     try:
         for epoch in range(start_epoch, cfg.epochs):
             t0 = time.perf_counter()
-            torch.manual_seed(epoch_seed(cfg.seed, epoch, 2))
+            torch.manual_seed(epoch_seed(cfg.seed, epoch, 2, dist.rank))
             train_ds.set_epoch(epoch)
             lr = learning_rate(cfg, epoch)
             for group in optimizer.param_groups:
                 group["lr"] = lr
             use_pose = cfg.loss.use_pose_loss and epoch >= cfg.pose_loss_start_epoch
             loss_cfg = dataclasses.replace(cfg.loss, use_pose_loss=use_pose)
+            drop_last = len(train_ds) > cfg.batch_size
+            if sampler is not None:
+                sampler.set_epoch(epoch)
             loader = DataLoader(
-                train_ds, batch_size=cfg.batch_size, shuffle=True,
+                train_ds, batch_size=local_batch, shuffle=sampler is None, sampler=sampler,
                 generator=torch.Generator().manual_seed(epoch_seed(cfg.seed, epoch, 0)),
                 num_workers=cfg.num_workers, worker_init_fn=worker_init_fn,
-                drop_last=len(train_ds) > cfg.batch_size, persistent_workers=False)
-            doe_gen = torch.Generator(device).manual_seed(epoch_seed(cfg.seed, epoch, 1))
+                drop_last=drop_last, persistent_workers=False)
+            doe_gen = torch.Generator(device).manual_seed(epoch_seed(cfg.seed, epoch, 1,
+                                                                     dist.rank))
             n_steps = len(loader) if cfg.max_steps_per_epoch is None else \
                 min(len(loader), cfg.max_steps_per_epoch)
-            sums = {k: 0.0 for k in ("loss", "offset", "pose", "trans", "rot")}
+            if dist.enabled and drop_last:   # padding must not add a step the 1-process run lacks
+                n_steps = min(n_steps, len(train_ds) // cfg.batch_size)
+            sums = {k: 0.0 for k in LOSS_KEYS}
             window = {k: 0.0 for k in sums}
             done = skipped = in_window = 0
-            model.train()
+            net.train()
             bar = tqdm(total=n_steps, desc=f"epoch {epoch + 1}/{cfg.epochs}",
                        disable=not progress, leave=False)
             for i, batch in enumerate(loader):
                 if i >= n_steps:
                     break
                 b = {k: v.to(device) for k, v in batch.items()}
-                out, est = predict_pose(model, b["rgb"], b["points"], b["choose"],
+                out, est = predict_pose(forward if amp_dtype is not None else net,
+                                        b["rgb"], b["points"], b["choose"],
                                         b["obj_index"], b["keypoints"] if use_pose else None,
                                         b["model_points"], settings, doe_gen)
                 T = None if sym_T is None else sym_T[b["obj_index"]]
@@ -424,14 +537,28 @@ def train(cfg: TrainConfig, data_root: str | Path, split: str, out_dir: str | Pa
                                    None if est is None else est.t, b["R"], b["t"],
                                    b["symmetric"], b["model_points"], loss_cfg, T, M)
                 optimizer.zero_grad(set_to_none=True)
-                if not torch.isfinite(losses["total"].detach()):
+                finite = torch.isfinite(losses["total"].detach())
+                if dist.enabled:        # skip a step in every process, or in none
+                    finite = dist.all_true(bool(finite))
+                if not finite:
                     skipped += 1
                     bar.update(1)
+                    if dist.enabled:    # finish DDP's gradient reduction of this forward
+                        sum(p.sum() * 0.0 for p in model.parameters()).backward()
+                        optimizer.zero_grad(set_to_none=True)
                     continue
-                losses["total"].backward()
+                if scaler is not None:
+                    scaler.scale(losses["total"]).backward()
+                    scaler.unscale_(optimizer)
+                else:
+                    losses["total"].backward()
                 if cfg.grad_clip is not None:
                     torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                optimizer.step()
+                if scaler is not None:
+                    scaler.step(optimizer)
+                    scaler.update()
+                else:
+                    optimizer.step()
                 step += 1
                 done += 1
                 in_window += 1
@@ -443,28 +570,36 @@ def train(cfg: TrainConfig, data_root: str | Path, split: str, out_dir: str | Pa
                 bar.update(1)
                 bar.set_postfix(loss=f"{sums['loss'] / done:.4f}")
                 if in_window == cfg.log_every:
-                    log.write({"epoch": epoch, "step": step, "kind": "step", "lr": lr,
-                               "skipped": skipped,
-                               **{k: v / in_window for k, v in window.items()}})
+                    means = mean_over_processes(window, in_window)
+                    if log is not None:
+                        log.write({"epoch": epoch, "step": step, "kind": "step", "lr": lr,
+                                   "skipped": skipped, **means})
                     window = {k: 0.0 for k in sums}
                     in_window = 0
             bar.close()
             row = {"epoch": epoch, "step": step, "kind": "epoch", "lr": lr, "skipped": skipped,
-                   **{k: (v / done if done else float("nan")) for k, v in sums.items()}}
+                   **mean_over_processes(sums, done)}
             if val_ds is not None:
-                val = validate(estimator, val_ds, cfg.val_max_samples, cfg.batch_size,
-                               cfg.num_workers, False)
+                dist.broadcast_buffers(model)   # BatchNorm statistics of rank 0 everywhere
+                val = validate(estimator, val_ds, cfg.val_max_samples, local_batch,
+                               cfg.num_workers, False, dist)
                 row.update({f"val_{k}": val[k] for k in VAL_KEYS}, val_count=val["count"])
             row["seconds"] = time.perf_counter() - t0
-            log.write(row)
             history.append(row)
-            save_checkpoint(last_path, model, optimizer, epoch + 1, config_dict, objects,
-                            step=step, history=history)
             metric = row.get("val_add_s_auc")
-            if metric is not None and (best_metric is None or metric > best_metric):
+            improved = metric is not None and (best_metric is None or metric > best_metric)
+            if improved:
                 best_metric = metric
-                save_checkpoint(best_path, model, None, epoch + 1, config_dict, objects,
-                                {"best_metric": "val_add_s_auc"}, step=step, history=history)
+            if main:
+                log.write(row)
+                extra = {"grad_scaler": scaler.state_dict()} if scaler is not None else None
+                save_checkpoint(last_path, model, optimizer, epoch + 1, config_dict, objects,
+                                extra, step=step, history=history)
+                if improved:
+                    save_checkpoint(best_path, model, None, epoch + 1, config_dict, objects,
+                                    {"best_metric": "val_add_s_auc"}, step=step,
+                                    history=history)
+            dist.barrier()                      # the checkpoints are on disk for everyone
             if progress:
                 msg = f"epoch {epoch + 1}/{cfg.epochs}: loss {row['loss']:.4f} lr {lr:.2e}"
                 if metric is not None:
@@ -474,10 +609,11 @@ def train(cfg: TrainConfig, data_root: str | Path, split: str, out_dir: str | Pa
             if on_epoch_end is not None:
                 on_epoch_end(epoch, row)
     finally:
-        log.close()
+        if log is not None:
+            log.close()
     return {"history": history, "last": last_path,
             "best": best_path if best_path.is_file() else None, "best_metric": best_metric,
-            "step": step, "epochs_run": cfg.epochs - start_epoch}
+            "step": step, "epochs_run": cfg.epochs - start_epoch, "rank": dist.rank}
 
 
 # --------------------------------------------------------------------------- CLI
@@ -522,6 +658,8 @@ def run(args) -> int:
     cfg = config_from_args(args)
     result = train(cfg, args.data_root, args.split, args.out, progress=not args.quiet,
                    resume=args.resume)
+    if result["rank"] != 0:
+        return 0
     print(f"wrote {result['last']}" + (f" and {result['best']} (val ADD(-S) AUC "
                                        f"{result['best_metric']:.2f})" if result["best"] else ""))
     return 0

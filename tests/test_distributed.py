@@ -1,0 +1,179 @@
+"""Distributed training: the torchrun environment, the shard sampler, and a 2-process gloo run
+of ``rede train`` under ``torch.distributed.run`` against the same run in one process."""
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from torch.utils.data import DataLoader
+
+import fixtures_rede
+from rede.api import PoseEstimator
+from rede.checkpoint import load_checkpoint
+from rede.distributed import (DistributedError, ShardSampler, launch_env,
+                              process_device, process_group)
+from rede.train import build_datasets, epoch_seed, local_batch_size, train, validate
+from sim.config import ConfigError, to_dict
+
+REPO = Path(__file__).resolve().parents[1]
+SPLIT = fixtures_rede.SPLIT
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+# --------------------------------------------------------------------------- plumbing
+def test_launch_env_parsing():
+    assert launch_env({}) is None
+    env = launch_env({"WORLD_SIZE": "4", "RANK": "3", "LOCAL_RANK": "1"})
+    assert (env.rank, env.world_size, env.local_rank) == (3, 4, 1)
+    env = launch_env({"WORLD_SIZE": "2", "RANK": "1"})
+    assert (env.rank, env.world_size, env.local_rank) == (1, 2, 1)
+    for bad in ({"WORLD_SIZE": "two"}, {"WORLD_SIZE": "2", "RANK": "2"},
+                {"WORLD_SIZE": "0"}):
+        with pytest.raises(DistributedError, match="WORLD_SIZE"):
+            launch_env(bad)
+
+
+def test_single_process_group_is_a_no_op():
+    with process_group("auto", "cpu", environ={}) as d:
+        assert (d.rank, d.world_size, d.enabled, d.is_main) == (0, 1, False, True)
+        assert d.all_reduce_sum([1.5, 2.0]) == [1.5, 2.0]
+        assert d.all_true(False) is False and d.all_gather_object({"a": 1}) == [{"a": 1}]
+        model = torch.nn.Linear(2, 2)
+        assert d.wrap(model) is model
+    assert not torch.distributed.is_initialized()
+    with pytest.raises(DistributedError, match="backend"):
+        with process_group("mpi", "cpu", environ={}):
+            pass
+    assert process_device("cpu") == torch.device("cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(DistributedError, match="CUDA"):
+            process_device("cuda", 1, True)
+
+
+@pytest.mark.parametrize("n, batch, world", [(22, 4, 2), (23, 4, 2), (30, 6, 3)])
+def test_shards_make_up_the_one_process_batches(n, batch, world):
+    """Rank r's k-th batch of batch/world samples, over all ranks, is the one-process run's
+    k-th batch, for every epoch (the same permutation, dealt out round robin)."""
+    seed_of = lambda e: epoch_seed(7, e, 0)   # noqa: E731
+    data = list(range(n))
+    samplers = [ShardSampler(data, world, r, seed_of) for r in range(world)]
+    for epoch in (0, 3):
+        one = DataLoader(data, batch_size=batch, shuffle=True, drop_last=True,
+                         generator=torch.Generator().manual_seed(seed_of(epoch)))
+        ref = [sorted(b.tolist()) for b in one]
+        per_rank = []
+        for s in samplers:
+            s.set_epoch(epoch)
+            per_rank.append([b.tolist() for b in DataLoader(data, batch_size=batch // world,
+                                                            sampler=s, drop_last=True)])
+        steps = n // batch          # train() stops the ranks there (padding adds no step)
+        merged = [sorted(sum((r[k] for r in per_rank), [])) for k in range(steps)]
+        assert merged == ref[:steps]
+    assert len(set(tuple(s) for s in merged)) == steps
+
+
+def test_global_batch_must_split_evenly():
+    assert local_batch_size(16, 1) == 16 and local_batch_size(16, 4) == 4
+    with pytest.raises(ConfigError, match="global batch"):
+        local_batch_size(6, 4)
+
+
+# --------------------------------------------------------------------------- 2-process run
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """The same configuration trained in one process and in two (torchrun, gloo)."""
+    tmp = tmp_path_factory.mktemp("dist")
+    root = fixtures_rede.build(tmp / "bop")
+    # all points in the DOE residuals: no random subsets, so validation is deterministic
+    cfg = fixtures_rede.tiny_config(epochs=5, pose_loss_start_epoch=3, val_fraction=0.34,
+                                    n_residual_points=None, n_residual_model_points=None)
+    one = train(cfg, root, SPLIT, tmp / "one", progress=False)
+    cfg_file = tmp / "tiny.yaml"
+    cfg_file.write_text(yaml.safe_dump(to_dict(cfg)))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
+        env.pop(k, None)
+    proc = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2",
+         f"--master_port={_free_port()}", "-m", "rede.cli", "train", "--data", str(root),
+         "--split", SPLIT, "--out", str(tmp / "two"), "--config", str(cfg_file)],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return root, cfg, one, tmp / "two", proc
+
+
+def test_two_processes_write_one_run_folder(runs):
+    _, cfg, _, out, proc = runs
+    assert sorted(p.name for p in out.iterdir()) == ["best.pt", "config.yaml", "last.pt",
+                                                      "log.csv"]
+    log = (out / "log.csv").read_text().splitlines()
+    assert sum(line.startswith("epoch,") for line in log) == 1         # one header
+    epochs = [line.split(",")[0] for line in log[1:] if ",epoch," in line]
+    assert epochs == [str(e) for e in range(cfg.epochs)]                # no duplicate rows
+    # rank 0 alone prints
+    out_lines = proc.stdout.splitlines()
+    assert sum(line.startswith("training on ") for line in out_lines) == 1
+    assert "2 processes (gloo)" in proc.stdout
+    assert sum(line.startswith("epoch ") for line in out_lines) == cfg.epochs
+    assert sum(line.startswith("wrote ") for line in out_lines) == 1
+    state = load_checkpoint(out / "last.pt")
+    assert state["epoch"] == cfg.epochs and state["config"]["batch_size"] == cfg.batch_size
+
+
+def test_two_processes_train_like_one(runs):
+    """Same seed, same global batch: the same initial weights and the same samples in every
+    step.  On the CPU the one difference is BatchNorm: PyTorch's SyncBatchNorm is CUDA-only,
+    so each gloo process normalises over its 2 samples instead of the batch of 4.  That
+    moves the epoch losses by up to ~12 % here (0.7 % in the first epoch, which starts from
+    identical weights); the tolerance, 25 %, is well below the 2-fold fall of the offset loss
+    over the first epochs, and a wrong reduction (summed instead of averaged gradients or
+    losses, or unsynchronised replicas: see the validation test) lands far outside it."""
+    _, cfg, one, out, _ = runs
+    two = load_checkpoint(out / "last.pt")["history"]
+    one = one["history"]
+    assert [h["step"] for h in two] == [h["step"] for h in one]       # same steps per epoch
+    for curve in (one, two):
+        assert curve[2]["offset"] < 0.6 * curve[0]["offset"]          # both decrease
+        assert curve[-1]["offset"] < 0.6 * curve[0]["offset"]
+        assert all(h["pose"] == 0 for h in curve[:3]) and all(h["pose"] > 0 for h in curve[3:])
+    assert two[0]["loss"] == pytest.approx(one[0]["loss"], rel=0.03)
+    for a, b in zip(one, two):
+        for key in ("loss", "offset", "pose"):
+            assert b[key] == pytest.approx(a[key], rel=0.25, abs=1e-9), (a["epoch"], key)
+
+
+def test_replicas_stay_in_sync(runs):
+    """Validation is split between the processes and gathered: it equals validating rank 0's
+    final checkpoint in one process only if rank 1 held the same weights and BatchNorm
+    statistics."""
+    root, cfg, _, out, _ = runs
+    state = load_checkpoint(out / "last.pt")
+    _, _, val_ds, _ = build_datasets(cfg, root, SPLIT)
+    est = PoseEstimator.from_checkpoint(out / "last.pt", temperature=cfg.temperature,
+                                        n_residual_points=None, n_model_points=None,
+                                        seed=cfg.seed)
+    val = validate(est, val_ds, cfg.val_max_samples, cfg.batch_size // 2, 0, False)
+    last = state["history"][-1]
+    assert last["val_count"] == val["count"] == len(val_ds)
+    for k in ("adds_auc", "add_s_auc", "adds_below_2cm", "add_s_below_01d"):
+        assert last[f"val_{k}"] == pytest.approx(val[k], abs=1e-3), k
+    aucs = [h["val_add_s_auc"] for h in state["history"]]
+    assert len(set(np.round(aucs, 6))) > 1          # the metric moves: the check can fail
