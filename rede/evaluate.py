@@ -1,4 +1,5 @@
-"""``rede eval``: evaluate a REDE checkpoint on a BOP split (per-object tables and plots).
+"""``rede eval``: evaluate a REDE checkpoint on a BOP split or on YCB-Video frames
+(per-object tables and plots).
 
 Every annotated instance of the split (with ``visib_fract`` and valid-depth pixels above the
 checkpoint's data thresholds, as in training) is one sample, preprocessed without
@@ -17,6 +18,22 @@ ADD(-S) AUC (0-10 cm), ADD-S < 2 cm, ADD(-S) < 0.1 diameter, count (:mod:`rede.m
 
 Ablations: ``--estimator doe|svd|ransac`` (the pose solver), ``--no-doe-keypoints`` (plain
 mean of the keypoint votes instead of the confidence-weighted one), ``--temperature``.
+
+Data (``--format``):
+
+- ``bop`` (default): every annotated instance of ``--split``, or with ``--targets
+  test_targets_bop19.json`` only the BOP targets (:mod:`rede.bop_targets`; ground-truth
+  masks, where BOP's own protocol uses detections);
+- ``ycbv``: YCB-Video's native layout (:mod:`rede.ycbv`), the frames of ``--frames`` (a list
+  file, a name under ``image_sets/``, or a glob; default ``image_sets/keyframe.txt``), masks
+  from the label images, models from ``--models`` (default ``DIR/models``: YCB-Video's
+  points.xyz folders, a YCB objects folder with objects.json, or a BOP models folder).  The
+  checkpoint's models must be in the YCB-Video frame (train on ``rede datagen --model-frame
+  ycbv`` data): a checkpoint whose models sit elsewhere (bounding-box centres more than 1 cm
+  from the data's) is refused.  ADD / ADD-S are computed on the data's models with
+  YCB-Video's symmetric objects; there is no ``visib_fract`` (NaN in the report).
+
+    rede eval --format ycbv --data YCB_Video_Dataset --models ycb --ckpt RUN/best.pt
 """
 from __future__ import annotations
 
@@ -71,9 +88,11 @@ def collate_eval(samples: list[dict]) -> dict:
             "batch": default_collate(items) if items else None}
 
 
-def sample_errors(estimator, batch: dict, est) -> dict[str, np.ndarray]:
+def sample_errors(estimator, batch: dict, est, objects=None) -> dict[str, np.ndarray]:
     """Per-sample errors of a batch: {"add", "adds", "add_or_adds" metres, "rot_err_deg",
-    "trans_err_m", "score"} (B,) float64 arrays; symmetry from the estimator's table."""
+    "trans_err_m", "score"} (B,) float64 arrays.  Model points and symmetry from
+    ``objects`` (an :class:`rede.keypoints.ObjectTable` of the data's models), default the
+    estimator's table."""
     import torch
 
     from rede import metrics
@@ -81,9 +100,15 @@ def sample_errors(estimator, batch: dict, est) -> dict[str, np.ndarray]:
     R, t = est.R.double(), est.t.double()
     dev = R.device
     R_gt, t_gt = batch["R"].to(dev).double(), batch["t"].to(dev).double()
-    pts = estimator.model_points(batch["obj_id"]).double()
-    sym = torch.tensor([estimator.objects[int(i)].symmetric for i in batch["obj_id"]],
-                       device=dev)
+    ids = [int(i) for i in torch.as_tensor(batch["obj_id"]).reshape(-1).tolist()]
+    if objects is None:
+        objects = estimator.objects
+        pts = estimator.model_points(batch["obj_id"]).double()
+    else:
+        M = min(len(objects[i].model_points) for i in objects)
+        pts = torch.stack([torch.as_tensor(np.asarray(objects[i].model_points[:M]))
+                           for i in ids]).to(dev).double()
+    sym = torch.tensor([objects[i].symmetric for i in ids], device=dev)
     with torch.no_grad():
         a = metrics.add(R, t, R_gt, t_gt, pts)
         s = metrics.adds(R, t, R_gt, t_gt, pts)
@@ -95,12 +120,14 @@ def sample_errors(estimator, batch: dict, est) -> dict[str, np.ndarray]:
 
 
 def run_estimator(estimator, dataset, indices=None, batch_size: int = 16, num_workers: int = 0,
-                  progress: bool = False, desc: str = "eval") -> dict[str, np.ndarray]:
+                  progress: bool = False, desc: str = "eval",
+                  objects=None) -> dict[str, np.ndarray]:
     """Estimate every sample of ``dataset`` (a :class:`rede.data.PoseDataset`, or the given
     ``indices`` of it) -> per-sample arrays (:data:`SAMPLE_KEYS`, data set order).
 
     Failed samples have ``valid`` False and NaN errors.  Batched DataLoader, no augmentation
-    (the data set's own ``train`` flag and mask source apply).
+    (the data set's own ``train`` flag and mask source apply).  ``objects``: the table whose
+    models, diameters and symmetries the errors use (default: the estimator's).
     """
     import torch
     from torch.utils.data import DataLoader
@@ -130,7 +157,7 @@ def run_estimator(estimator, dataset, indices=None, batch_size: int = 16, num_wo
             valid[sl] = ok
             if chunk["batch"] is not None:
                 est = estimator.estimate_batch(chunk["batch"], generator)
-                errs = sample_errors(estimator, chunk["batch"], est)
+                errs = sample_errors(estimator, chunk["batch"], est, objects)
                 rows = np.flatnonzero(ok) + pos
                 for k, v in errs.items():
                     out[k][rows] = v
@@ -139,7 +166,7 @@ def run_estimator(estimator, dataset, indices=None, batch_size: int = 16, num_wo
     valid &= np.isfinite(out["add"]) & np.isfinite(out["adds"])
     for k in out:
         out[k][~valid] = np.nan
-    objs = estimator.objects
+    objs = estimator.objects if objects is None else objects
     return {**meta, "valid": valid, **out,
             "diameter": np.array([objs[int(i)].diameter for i in meta["obj_id"]], np.float64),
             "symmetric": np.array([objs[int(i)].symmetric for i in meta["obj_id"]], bool)}
@@ -190,12 +217,75 @@ def visib_fractions(root: Path, split: str, scene_id, im_id, gt_id) -> np.ndarra
 
 
 # --------------------------------------------------------------------------- evaluation
-def evaluate(ckpt: str | Path, data_root: str | Path, split: str, estimator: str = "doe",
-             mask: str = "gt", *, doe_keypoints: bool = True, temperature: float | None = None,
+DATA_FORMATS = ("bop", "ycbv")
+
+
+def eval_source(pe, data_root: Path, split: str | None, data_format: str = "bop",
+                targets: str | Path | None = None, frames=None,
+                models: str | Path | None = None):
+    """The frame source to evaluate ``pe`` (a :class:`rede.api.PoseEstimator`) on -> (source,
+    metric object table or None for the checkpoint's, {setting: value} for the report).
+
+    The source holds the checkpoint's objects only; see the module docstring for the formats.
+    """
+    from datagen import bop
+    from rede.data import BOPFrameSource, DataError
+
+    cfg = pe.data_cfg
+    if data_format == "bop":
+        split = split or "test"
+        known = set(bop.load_models_info(data_root))
+        obj_ids = tuple(i for i in pe.obj_ids if i in known)
+        if not obj_ids:
+            raise DataError(f"none of the checkpoint's objects {pe.obj_ids} is in "
+                            f"{data_root / 'models' / 'models_info.json'}")
+        if targets is not None:
+            from rede.bop_targets import BOPTargetSource
+
+            source = BOPTargetSource(data_root, split, targets, obj_ids)
+        else:
+            source = BOPFrameSource(data_root, split, cfg.min_visib_fract, cfg.min_valid_points,
+                                    obj_ids)
+        return source, None, {"split": split, "targets": None if targets is None
+                              else str(targets)}
+    if data_format == "ycbv":
+        from rede import ycbv
+
+        models = Path(models) if models is not None else data_root / "models"
+        classes = data_root / "image_sets" / "classes.txt"
+        table = ycbv.load_ycbv_models(models, pe.obj_ids, cfg.n_model_points,
+                                      cfg.n_fps_keypoints, strict=False,
+                                      classes=classes if classes.is_file() else None)
+        obj_ids = tuple(i for i in pe.obj_ids if i in table)
+        if not obj_ids:
+            raise DataError(f"none of the checkpoint's objects {pe.obj_ids} has a model in "
+                            f"{models} (YCB-Video ids {table.obj_ids})")
+        far = {i: d for i, d in ycbv.frame_offsets(pe.objects, table, obj_ids).items()
+               if d > ycbv.FRAME_TOLERANCE}
+        if far:
+            worst = max(far, key=far.get)
+            raise DataError(f"the checkpoint's models of objects {sorted(far)} are not in the "
+                            f"YCB-Video frame of {models} (object {worst}: bounding-box "
+                            f"centres {100 * far[worst]:.1f} cm apart); train on data written "
+                            f"with --model-frame ycbv")
+        frames = frames if frames is not None else (split or ycbv.DEFAULT_FRAMES)
+        source = ycbv.YCBVFrameSource(data_root, frames, 0, obj_ids)
+        return source, table, {"split": str(frames) if isinstance(frames, (str, Path))
+                               else "frames", "models": str(models)}
+    raise UserError(f"unknown data format {data_format!r}; choose one of {DATA_FORMATS}")
+
+
+def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
+             estimator: str = "doe", mask: str = "gt", *, data_format: str = "bop",
+             targets: str | Path | None = None, frames=None, models: str | Path | None = None,
+             doe_keypoints: bool = True, temperature: float | None = None,
              max_samples: int | None = None, batch_size: int = 16, num_workers: int = 0,
              device: str = "cpu", seed: int = 0, json_path: str | Path | None = None,
              plots_dir: str | Path | None = None, progress: bool = False) -> dict:
-    """Evaluate checkpoint ``ckpt`` on ``split`` of the BOP data set ``data_root``.
+    """Evaluate checkpoint ``ckpt`` on ``split`` of the BOP data set ``data_root`` (default
+    split ``test``; ``targets``: only the instances of a ``test_targets_bop19.json``), or with
+    ``data_format="ycbv"`` on the YCB-Video frames ``frames`` (default ``split``, else
+    ``keyframe``) with the models of ``models`` (see the module docstring).
 
     Returns the report: {"settings", "objects" [row], "mean" row, "all" row, "failed",
     "occlusion" {criterion: curve}, "samples" {key: list}, "table" (text)}; writes it as JSON
@@ -204,30 +294,31 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str, estimator: str
     import dataclasses
 
     from rede.api import PoseEstimator
-    from rede.data import BOPFrameSource, DataError, PoseDataset
+    from rede.data import PoseDataset
     from rede.metrics import format_table
     from rede import plots
-    from datagen import bop
 
     data_root = Path(data_root)
     settings = {"doe_keypoints": bool(doe_keypoints), "seed": int(seed)}
     if temperature is not None:
         settings["temperature"] = float(temperature)
     pe = PoseEstimator.from_checkpoint(ckpt, device=device, method=estimator, **settings)
-    known = set(bop.load_models_info(data_root))
-    obj_ids = tuple(i for i in pe.obj_ids if i in known)
-    if not obj_ids:
-        raise DataError(f"none of the checkpoint's objects {pe.obj_ids} is in "
-                        f"{data_root / 'models' / 'models_info.json'}")
+    source, metric_objects, data_settings = eval_source(pe, data_root, split, data_format,
+                                                        targets, frames, models)
+    split = data_settings["split"]
+    obj_ids = tuple(sorted({source.obj_id(i) for i in range(len(source))}))
     cfg = dataclasses.replace(pe.data_cfg, mask_source=mask, augment=False, obj_ids=obj_ids)
-    source = BOPFrameSource(data_root, split, cfg.min_visib_fract, cfg.min_valid_points, obj_ids)
     dataset = PoseDataset(source, pe.objects, cfg, train=False, seed=seed,
-                          name=str(data_root / split))
+                          name=str(data_root / split) if data_format == "bop"
+                          else f"{data_root} ({split})")
     indices = evenly_spaced(len(dataset), max_samples)
     samples = run_estimator(pe, dataset, indices, batch_size, num_workers, progress,
-                            desc=f"eval {split}")
-    samples["visib_fract"] = visib_fractions(data_root, split, samples["scene_id"],
-                                             samples["im_id"], samples["gt_id"])
+                            desc=f"eval {split}", objects=metric_objects)
+    if data_format == "bop":
+        samples["visib_fract"] = visib_fractions(data_root, split, samples["scene_id"],
+                                                 samples["im_id"], samples["gt_id"])
+    else:                                       # YCB-Video has no amodal masks
+        samples["visib_fract"] = np.full(len(samples["obj_id"]), np.nan)
     summary = summarize(samples)
     table = summary.pop("table")
     occlusion = 1.0 - np.nan_to_num(samples["visib_fract"], nan=1.0)
@@ -238,7 +329,8 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str, estimator: str
     }
     occ_curves = {k: plots.occlusion_accuracy(occlusion, v) for k, v in correct.items()}
     report = {
-        "settings": {"checkpoint": str(ckpt), "data": str(data_root), "split": split,
+        "settings": {"checkpoint": str(ckpt), "data": str(data_root), "format": data_format,
+                     **data_settings,
                      "estimator": estimator, "mask": mask,
                      **dataclasses.asdict(pe.settings),
                      "max_samples": max_samples, "n_samples": int(len(indices)),
@@ -301,8 +393,18 @@ def _json_safe(obj):
 # --------------------------------------------------------------------------- CLI
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", dest="data_root", type=Path, required=True,
-                   help="BOP data set folder (with models/ and the split)")
-    p.add_argument("--split", default="test", help="split to evaluate (default: test)")
+                   help="data set folder: BOP (with models/ and the split) or YCB-Video")
+    p.add_argument("--format", dest="data_format", choices=DATA_FORMATS, default="bop",
+                   help="layout of --data: a BOP data set or YCB-Video's own (default: bop)")
+    p.add_argument("--split", help="BOP split to evaluate (default: test); ycbv: the frame "
+                                   "list image_sets/SPLIT.txt (default: keyframe)")
+    p.add_argument("--targets", type=Path,
+                   help="bop: evaluate only the instances of this test_targets_bop19.json")
+    p.add_argument("--frames", help="ycbv: frame list file, or a glob under --data "
+                                    "(e.g. 'data/0048/*-color.png')")
+    p.add_argument("--models", type=Path, help="ycbv: models folder - YCB-Video's "
+                   "<name>/points.xyz, a YCB objects folder with objects.json, or BOP models "
+                   "(default: DATA/models)")
     p.add_argument("--ckpt", type=Path, required=True, help="checkpoint (RUN/best.pt)")
     p.add_argument("--json", dest="json_path", type=Path, help="write the report here")
     p.add_argument("--estimator", choices=("doe", "svd", "ransac"), default="doe",
@@ -330,15 +432,22 @@ def run(args) -> int:
     device = args.device
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
+    if args.data_format == "bop" and (args.frames or args.models):
+        raise UserError("--frames and --models are for --format ycbv")
+    if args.data_format == "ycbv" and args.targets:
+        raise UserError("--targets is for --format bop")
     report = evaluate(args.ckpt, args.data_root, args.split, args.estimator, args.mask,
-                      doe_keypoints=args.doe_keypoints, temperature=args.temperature,
+                      data_format=args.data_format, targets=args.targets, frames=args.frames,
+                      models=args.models, doe_keypoints=args.doe_keypoints,
+                      temperature=args.temperature,
                       max_samples=args.max_samples, batch_size=args.batch_size,
                       num_workers=args.workers, device=device, seed=args.seed,
                       json_path=args.json_path, plots_dir=args.plots_dir,
                       progress=not args.quiet)
     s = report["settings"]
     print(f"{s['estimator']} estimator, {s['mask']} masks, {s['n_samples']} samples "
-          f"({report['failed']} failed) of {s['data']}/{s['split']}")
+          f"({report['failed']} failed) of {s['data']} ({s['format']} {s['split']}"
+          + (f", targets {s['targets']}" if s.get("targets") else "") + ")")
     print(report["table"])
     for p in [args.json_path, *report.get("plots", [])]:
         if p is not None:

@@ -1,0 +1,309 @@
+"""Real-data readers: YCB-Video's native layout and BOP test targets, on frames of our own
+generator converted to those formats, and ``rede eval --format ycbv|bop --targets``."""
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import scipy.io
+import torch
+from scipy.spatial import cKDTree
+
+import fixtures_rede
+from datagen import bop
+from rede import ycbv
+from rede.bop_targets import BOPTargetSource, load_targets, targets_of_split, write_targets
+from rede.checkpoint import save_checkpoint
+from rede.cli import main
+from rede.data import DataConfig, DataError, PoseDataset
+from rede.keypoints import load_object_table
+from rede.network import REDENet
+from sim.config import to_dict
+
+REPO = Path(__file__).resolve().parents[1]
+SPLIT = "test"
+SELECT = ("003_cracker_box", "005_tomato_soup_can")   # YCB-Video ids 2 and 4
+FIRST_SCENE = 48                                      # YCB-Video's test scenes are 48-59
+CFG = DataConfig(num_points=128, crop_size=32, min_valid_points=20)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def generated(ycb_dir, cache_dir, tmp_path_factory):
+    """One generated scene (2 views, cracker box + soup can) in the google_16k mesh frame."""
+    out = tmp_path_factory.mktemp("gen")
+    subprocess.run([sys.executable, "-m", "rede.cli", "datagen", "--objects", str(ycb_dir),
+                    "--select", *SELECT, "--out", str(out), "--split", SPLIT, "--scenes", "1",
+                    "--views", "2", "--workers", "1", "--width", "320", "--height", "240",
+                    "--no-noise", "--objects-per-scene", "2", "2", "--rgb-format", "png",
+                    "--quiet"], cwd=REPO, check=True, capture_output=True, timeout=300)
+    return out
+
+
+def _transforms(ycb_dir) -> dict[int, np.ndarray]:
+    """YCB-Video id -> T_g16k_to_ycbv (4, 4)."""
+    meta = json.loads((Path(ycb_dir) / "objects.json").read_text())
+    return {e["ycbv_obj_id"]: np.asarray(e["T_g16k_to_ycbv"], float).reshape(4, 4)
+            for e in meta.values()}
+
+
+def _bop_frames(root):
+    """(scene_id, im_id) -> (scene dict, annotations) of the generated split."""
+    out = {}
+    for sid in bop.list_scenes(root, SPLIT):
+        scene = bop.load_scene(root, SPLIT, sid)
+        for im_id, anns in scene["gt"].items():
+            out[sid, im_id] = (scene, anns)
+    return out
+
+
+@pytest.fixture(scope="module")
+def ycbv_root(generated, ycb_dir, tmp_path_factory):
+    """The generated frames written in YCB-Video's layout: color / depth / label PNGs and
+    meta.mat with the poses moved into the YCB-Video model frame, T_cam_ycbv = T_cam_g16k
+    inv(T_g16k_to_ycbv); keyframe.txt, classes.txt and points.xyz models."""
+    root = tmp_path_factory.mktemp("ycbv")
+    T = _transforms(ycb_dir)
+    names = []
+    for (sid, im_id), (scene, anns) in sorted(_bop_frames(generated).items()):
+        cam = scene["camera"][im_id]
+        assert cam["depth_scale"] == pytest.approx(0.1)   # 0.1 mm steps = 1 / 10000 m
+        name = f"{FIRST_SCENE + sid:04d}/{im_id + 1:06d}"
+        prefix = root / "data" / name
+        prefix.parent.mkdir(parents=True, exist_ok=True)
+        sdir = scene["dir"]
+        rgb = bop.load_rgb(bop.image_path(sdir, "rgb", im_id))
+        cv2.imwrite(f"{prefix}-color.png", rgb[:, :, ::-1])
+        depth = cv2.imread(str(bop.image_path(sdir, "depth", im_id)), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(f"{prefix}-depth.png", depth)
+        label = np.zeros(depth.shape, np.uint8)
+        for g, a in enumerate(anns):
+            label[bop.load_mask(bop.image_path(sdir, "mask_visib", im_id, g))] = a.obj_id
+        cv2.imwrite(f"{prefix}-label.png", label)
+        poses = np.stack([(a.T_cam_model @ np.linalg.inv(T[a.obj_id]))[:3] for a in anns], -1)
+        scipy.io.savemat(f"{prefix}-meta.mat", {
+            "poses": poses, "intrinsic_matrix": cam["K"], "factor_depth": np.array([[10000.0]]),
+            "cls_indexes": np.array([[a.obj_id] for a in anns], np.float64)})
+        names.append(name)
+    (root / "image_sets").mkdir()
+    (root / "image_sets" / "keyframe.txt").write_text("\n".join(names) + "\n")
+    meta = json.loads((Path(ycb_dir) / "objects.json").read_text())
+    order = sorted(meta, key=lambda k: meta[k]["ycbv_obj_id"])
+    (root / "image_sets" / "classes.txt").write_text("\n".join(order) + "\n")
+    import trimesh
+    for name in SELECT:                     # YCB-Video's points.xyz: metres, YCB-Video frame
+        mesh = trimesh.load(Path(ycb_dir) / name / "google_16k" / "textured.obj", force="mesh",
+                            skip_materials=True)
+        pts, _ = trimesh.sample.sample_surface(mesh, 30_000, seed=1)
+        M = T[meta[name]["ycbv_obj_id"]]
+        (root / "models" / name).mkdir(parents=True)
+        np.savetxt(root / "models" / name / "points.xyz", pts @ M[:3, :3].T + M[:3, 3],
+                   fmt="%.6f")
+    return root
+
+
+# --------------------------------------------------------------------------- YCB-Video
+def test_ycbv_reader_recovers_poses_masks_and_depth(generated, ycbv_root, ycb_dir):
+    T = _transforms(ycb_dir)
+    frames = _bop_frames(generated)
+    source = ycbv.YCBVFrameSource(ycbv_root)              # image_sets/keyframe.txt
+    assert len(source) == sum(len(a) for _, a in frames.values()) == 4
+    for i in range(len(source)):
+        f = source.load(i)
+        scene_id, im_id, gt_id = f.frame
+        scene, anns = frames[scene_id - FIRST_SCENE, im_id - 1]
+        a, sdir = anns[gt_id], scene["dir"]
+        assert f.obj_id == a.obj_id == source.obj_id(i) and f.obj_id in (2, 4)
+        np.testing.assert_allclose(f.T_cam_model, a.T_cam_model @ np.linalg.inv(T[a.obj_id]),
+                                   atol=1e-12)
+        # the YCB-Video frame is centimetres away from the mesh frame
+        assert np.linalg.norm(f.T_cam_model[:3, 3] - a.T_cam_model[:3, 3]) > 0.02
+        mask = bop.load_mask(bop.image_path(sdir, "mask_visib", im_id - 1, gt_id))
+        assert mask.sum() > 1000 and np.array_equal(f.mask, mask)
+        depth = bop.load_depth(bop.image_path(sdir, "depth", im_id - 1), 0.1)
+        np.testing.assert_allclose(f.depth, depth, atol=1e-6)
+        np.testing.assert_array_equal(f.rgb, bop.load_rgb(bop.image_path(sdir, "rgb", im_id - 1)))
+        np.testing.assert_allclose(f.K, scene["camera"][im_id - 1]["K"])
+    assert {tuple(r[:2]) for r in source.refs} == {(48, 1), (48, 2)}
+
+
+@pytest.fixture(scope="module")
+def tables(generated, ycbv_root, ycb_dir):
+    """Dense model tables: YCB-Video frame from the google_16k meshes + objects.json, from
+    points.xyz, and the generator's own (mesh-frame) BOP models."""
+    n = 20_000
+    return {"g16k": ycbv.load_ycbv_models(ycb_dir, (2, 4), n),
+            "xyz": ycbv.load_ycbv_models(ycbv_root / "models", None, n,
+                                         classes=ycbv_root / "image_sets" / "classes.txt"),
+            "mesh": load_object_table(generated, None, n)}
+
+
+def test_samples_lie_on_the_ycbv_frame_models(ycbv_root, tables):
+    g16k, xyz, mesh = tables["g16k"], tables["xyz"], tables["mesh"]
+    assert g16k.obj_ids == xyz.obj_ids == mesh.obj_ids == [2, 4]
+    assert not any(g16k[i].symmetric or xyz[i].symmetric for i in (2, 4))
+    for i in (2, 4):
+        assert g16k[i].diameter == pytest.approx(mesh[i].diameter, rel=0.01)
+        assert xyz[i].diameter == pytest.approx(mesh[i].diameter, rel=0.02)
+    offsets = ycbv.frame_offsets(g16k, xyz)
+    assert max(offsets.values()) < 0.003
+    assert min(ycbv.frame_offsets(g16k, mesh).values()) > 0.02
+    source = ycbv.YCBVFrameSource(ycbv_root)
+    for name, table in (("g16k", g16k), ("xyz", xyz)):
+        ds = PoseDataset(source, table, dataclasses.replace(CFG, n_model_points=20_000))
+        trees = {i: cKDTree(table[i].model_points) for i in table}
+        far = cKDTree(mesh[2].model_points)
+        for j in range(len(ds)):
+            item = ds[j]
+            R, t = item["R"].double(), item["t"].double()
+            local = ((item["points"].double() - t) @ R).numpy()     # R^T (p - t)
+            d, _ = trees[int(item["obj_id"])].query(local)
+            assert np.median(d) < 2e-3, (name, j, np.median(d))
+            if int(item["obj_id"]) == 2:        # not on the mesh-frame model
+                assert np.median(far.query(local)[0]) > 1e-2
+
+
+def test_frame_lists_globs_and_errors(ycbv_root):
+    root = ycbv_root
+    every = ycbv.resolve_frames(root)
+    assert every == ycbv.resolve_frames(root, "keyframe") \
+        == ycbv.resolve_frames(root, root / "image_sets" / "keyframe.txt") \
+        == ycbv.resolve_frames(root, "data/0048/*-color.png") \
+        == ycbv.resolve_frames(root, ["0048/000001", "0048/000002"])
+    assert [ycbv.frame_key(p) for p in every] == [(48, 1), (48, 2)]
+    one = ycbv.YCBVFrameSource(root, ["0048/000002"], obj_ids=[4])
+    assert len(one) == 1 and one.obj_id(0) == 4 and one.load(0).frame[:2] == (48, 2)
+    label = ycbv.load_label(root / "data" / "0048" / "000001-label.png")
+    fewest = min(int((label == i).sum()) for i in (2, 4))
+    assert len(ycbv.YCBVFrameSource(root, ["0048/000001"], min_pixels=fewest + 1)) == 1
+    with pytest.raises(DataError, match="visible pixels"):
+        ycbv.YCBVFrameSource(root, ["0048/000001"], min_pixels=10 ** 6)
+    with pytest.raises(ycbv.YCBVFormatError, match="trainval"):
+        ycbv.resolve_frames(root, "trainval")
+    with pytest.raises(ycbv.YCBVFormatError, match="0049"):
+        ycbv.resolve_frames(root, "data/0049/*-color.png")
+    with pytest.raises(ycbv.YCBVFormatError, match="000009-meta.mat"):
+        ycbv.YCBVFrameSource(root, ["0048/000009"])
+    with pytest.raises(ycbv.YCBVFormatError, match=r"objects \[7\]"):
+        ycbv.load_ycbv_models(root / "models", [2, 7])
+
+
+def _ycbv_checkpoint(table, path: Path) -> Path:
+    """An untrained tiny network over ``table`` (its obj ids, its model frame)."""
+    cfg = fixtures_rede.tiny_config()
+    cfg = dataclasses.replace(cfg, network=dataclasses.replace(
+        cfg.network, n_objects=len(table), num_keypoints=cfg.data.n_fps_keypoints + 1))
+    torch.manual_seed(0)
+    return save_checkpoint(path, REDENet(cfg.network), None, 0, to_dict(cfg), table)
+
+
+def test_rede_eval_on_ycbv_frames(ycbv_root, ycb_dir, generated, tmp_path, capsys):
+    d = fixtures_rede.tiny_config().data
+    table = ycbv.load_ycbv_models(ycb_dir, (2, 4), d.n_model_points, d.n_fps_keypoints)
+    ckpt = _ycbv_checkpoint(table, tmp_path / "ycbv.pt")
+    reports = {}
+    for models in (ycb_dir, None):          # objects.json meshes, then DATA/models (points.xyz)
+        path = tmp_path / f"report_{models is None}.json"
+        argv = ["eval", "--format", "ycbv", "--data", str(ycbv_root), "--ckpt", str(ckpt),
+                "--json", str(path), "--workers", "0", "--quiet"]
+        assert main(argv + (["--models", str(models)] if models else [])) == 0
+        reports[models is None] = json.loads(path.read_text())
+    printed = capsys.readouterr().out
+    assert "ycbv keyframe" in printed and "mean over objects" in printed
+    for rep in reports.values():
+        assert rep["settings"]["format"] == "ycbv" and rep["settings"]["split"] == "keyframe"
+        assert rep["settings"]["n_instances"] == rep["settings"]["n_samples"] == 4
+        assert [r["obj_id"] for r in rep["objects"]] == [2, 4]
+        assert sum(r["count"] for r in rep["objects"]) == 4 and rep["failed"] == 0
+        s = rep["samples"]
+        assert sorted(zip(s["scene_id"], s["im_id"])) == [(48, 1), (48, 1), (48, 2), (48, 2)]
+        assert all(v is None for v in s["visib_fract"])
+        assert all(a is not None and a > 0 for a in s["add"])
+    # the same poses (the checkpoint's), scored on two samplings of the same models: the
+    # pose errors agree exactly, ADD up to the sampling of 200 model points of a far-off pose
+    r0, r1 = reports[False]["samples"], reports[True]["samples"]
+    for key in ("rot_err_deg", "trans_err_m"):
+        np.testing.assert_allclose(r0[key], r1[key], rtol=1e-9)
+    np.testing.assert_allclose(r0["add"], r1["add"], rtol=0.15)
+    # a checkpoint whose models are in the mesh frame is refused, in one line
+    mesh_ckpt = fixtures_rede.untrained_checkpoint(generated, tmp_path / "mesh.pt")
+    assert main(["eval", "--format", "ycbv", "--data", str(ycbv_root), "--models", str(ycb_dir),
+                 "--ckpt", str(mesh_ckpt), "--workers", "0", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "YCB-Video frame" in err and "--model-frame ycbv" in err and len(err.splitlines()) == 1
+
+
+# --------------------------------------------------------------------------- BOP targets
+def test_bop_targets_restrict_the_instances(generated, tmp_path):
+    all_targets = targets_of_split(generated, SPLIT)
+    assert all_targets.tolist() == [[0, 0, 2, 1], [0, 0, 4, 1], [0, 1, 2, 1], [0, 1, 4, 1]]
+    path = write_targets(tmp_path / "test_targets_bop19.json", all_targets[[0, 3]])
+    assert load_targets(path).tolist() == [[0, 0, 2, 1], [0, 1, 4, 1]]
+    source = BOPTargetSource(generated, SPLIT, path)
+    gt = bop.load_scene(generated, SPLIT, 0)["gt"]
+    assert [(s, i, o) for s, i, _, o in source.refs.tolist()] == [(0, 0, 2), (0, 1, 4)]
+    for k, (s, i, g, o) in enumerate(source.refs.tolist()):
+        assert gt[i][g].obj_id == o
+        np.testing.assert_allclose(source.load(k).T_cam_model, gt[i][g].T_cam_model)
+        assert np.array_equal(source.load(k).mask, bop.load_mask(
+            bop.image_path(bop.scene_dir(generated, SPLIT, s), "mask_visib", i, g)))
+    assert len(BOPTargetSource(generated, SPLIT, path, obj_ids=[4])) == 1
+    for bad, match in (([[0, 0, 2, 2]], "holds 1 instances"), ([[0, 7, 2, 1]], "image 7"),
+                       ([[3, 0, 2, 1]], "scene 3")):
+        with pytest.raises(bop.BOPFormatError, match=match):
+            BOPTargetSource(generated, SPLIT, write_targets(tmp_path / "bad.json", bad))
+    (tmp_path / "broken.json").write_text('[{"scene_id": 0, "im_id": 0}]')
+    with pytest.raises(bop.BOPFormatError, match="broken.json"):
+        load_targets(tmp_path / "broken.json")
+
+
+def test_targets_keep_the_most_visible_instances(tmp_path):
+    """Three instances of one object in an image: inst_count 2 keeps the two most visible."""
+    H, W = 16, 16
+    amodal = np.zeros((3, H, W), bool)
+    amodal[:, 2:10, 2:10] = True                          # 64 pixels each
+    visib = amodal.copy()
+    visib[0, 2:4] = False                                 # 48 visible: 0.75
+    visib[1, 2:9] = False                                 # 8 visible: 0.125
+    poses = np.tile(np.eye(4), (3, 1, 1))
+    poses[:, 2, 3] = [0.5, 0.6, 0.7]
+    with bop.SceneWriter(tmp_path, SPLIT, 0, rgb_format="png") as w:
+        w.add_frame(0, np.zeros((H, W, 3), np.uint8), np.ones((H, W), np.float32),
+                    np.eye(3), None, [5, 5, 5], poses, amodal, visib)
+    source = BOPTargetSource(tmp_path, SPLIT, [[0, 0, 5, 2]])
+    assert source.refs[:, 2].tolist() == [0, 2]           # visib 0.75 and 1.0, not 0.125
+    np.testing.assert_allclose(source.T_cam_model[:, 2, 3], [0.5, 0.7])
+
+
+def test_rede_eval_with_bop_targets(generated, tmp_path, capsys):
+    ckpt = fixtures_rede.untrained_checkpoint(generated, tmp_path / "mesh.pt")
+    targets = write_targets(tmp_path / "test_targets_bop19.json", [[0, 0, 2, 1], [0, 1, 2, 1],
+                                                                   [0, 1, 4, 1]])
+    report = tmp_path / "r.json"
+    assert main(["eval", "--data", str(generated), "--split", SPLIT, "--targets", str(targets),
+                 "--ckpt", str(ckpt), "--json", str(report), "--workers", "0", "--quiet"]) == 0
+    assert f"targets {targets}" in capsys.readouterr().out
+    rep = json.loads(report.read_text())
+    assert rep["settings"]["n_instances"] == 3 and rep["settings"]["targets"] == str(targets)
+    assert [(r["obj_id"], r["count"]) for r in rep["objects"]] == [(2, 2), (4, 1)]
+    s = rep["samples"]
+    assert sorted(zip(s["im_id"], s["obj_id"])) == [(0, 2), (1, 2), (1, 4)]
+    assert all(v == pytest.approx(1.0, abs=0.02) for v in s["visib_fract"])
+    # without targets: every annotated instance
+    full = tmp_path / "full.json"
+    assert main(["eval", "--data", str(generated), "--split", SPLIT, "--ckpt", str(ckpt),
+                 "--json", str(full), "--workers", "0", "--quiet"]) == 0
+    assert json.loads(full.read_text())["settings"]["n_instances"] == 4
+    assert main(["eval", "--format", "ycbv", "--data", str(generated), "--targets",
+                 str(targets), "--ckpt", str(ckpt), "--quiet"]) == 2
