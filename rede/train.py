@@ -540,12 +540,9 @@ def _train(cfg: TrainConfig, data_root: Path, split: str, out_dir: Path, progres
                 finite = torch.isfinite(losses["total"].detach())
                 if dist.enabled:        # skip a step in every process, or in none
                     finite = dist.all_true(bool(finite))
-                if not finite:
+                if not finite:          # (DDP accepts a forward without a backward)
                     skipped += 1
                     bar.update(1)
-                    if dist.enabled:    # finish DDP's gradient reduction of this forward
-                        sum(p.sum() * 0.0 for p in model.parameters()).backward()
-                        optimizer.zero_grad(set_to_none=True)
                     continue
                 if scaler is not None:
                     scaler.scale(losses["total"]).backward()

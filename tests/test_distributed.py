@@ -1,5 +1,7 @@
-"""Distributed training: the torchrun environment, the shard sampler, and a 2-process gloo run
-of ``rede train`` under ``torch.distributed.run`` against the same run in one process."""
+"""Distributed training: the torchrun environment, the shard sampler, a 2-process gloo run
+of ``rede train`` under ``torch.distributed.run`` against the same run in one process, and
+the mixed-precision code path."""
+import dataclasses
 import os
 import socket
 import subprocess
@@ -177,3 +179,42 @@ def test_replicas_stay_in_sync(runs):
         assert last[f"val_{k}"] == pytest.approx(val[k], abs=1e-3), k
     aucs = [h["val_add_s_auc"] for h in state["history"]]
     assert len(set(np.round(aucs, 6))) > 1          # the metric moves: the check can fail
+
+
+# --------------------------------------------------------------------------- mixed precision
+def test_amp_is_off_on_the_cpu():
+    from rede.train import _amp
+
+    cfg = fixtures_rede.tiny_config(amp=True, amp_dtype="fp16")
+    assert _amp(cfg, torch.device("cpu")) == (None, None)
+    with pytest.raises(ConfigError, match="amp_dtype"):
+        fixtures_rede.tiny_config(amp_dtype="fp8")
+
+
+def test_amp_code_path_with_a_grad_scaler(tmp_path, monkeypatch):
+    """The CUDA mixed-precision path (autocast around the network, float32 DOE and loss,
+    GradScaler, its state in last.pt and back on --resume), run on the CPU's bf16 autocast."""
+    import rede.train
+
+    root = fixtures_rede.build(tmp_path / "bop", n_scenes=1)
+    calls = []
+
+    def cpu_amp(cfg, device):
+        calls.append(device.type)
+        # the scale doubles after every finite step: it counts the steps it has seen
+        return torch.bfloat16, torch.amp.GradScaler("cpu", init_scale=256.0, growth_interval=1)
+
+    monkeypatch.setattr(rede.train, "_amp", cpu_amp)
+    cfg = fixtures_rede.tiny_config(epochs=2, pose_loss_start_epoch=1, max_steps_per_epoch=2,
+                                    amp=True)
+    out = tmp_path / "run"
+    hist = train(cfg, root, SPLIT, out, progress=False)["history"]
+    assert calls == ["cpu"] and all(np.isfinite(h["loss"]) and h["pose"] > 0 for h in hist[1:])
+    state = load_checkpoint(out / "last.pt")
+    steps = state["step"]
+    assert steps >= 2 and state["extra"]["grad_scaler"]["scale"] == 256.0 * 2 ** steps
+    resumed = train(dataclasses.replace(cfg, epochs=3), root, SPLIT, out, progress=False,
+                    resume=True)
+    state = load_checkpoint(out / "last.pt")
+    assert resumed["epochs_run"] == 1 and state["epoch"] == 3 and state["step"] > steps
+    assert state["extra"]["grad_scaler"]["scale"] == 256.0 * 2 ** state["step"]  # not reset
