@@ -1,9 +1,9 @@
-# The shipped YCB model (CPU, about an hour on 2 cores): the light network on 256-point, 96 px crops.
+# The shipped YCB model (CPU, about an hour on 2 cores; run with --threads 1): the light network on 256-point, 96 px crops.
 #   rede train --data data/ycb_sim --split train --out runs/ycb_sim --config configs/ycb_sim/train.yaml
 # Top-level keys are TrainConfig fields (also command-line flags, which override them);
 # the loss / network / data sections are rede.loss.LossConfig, rede.network.NetworkConfig
 # and rede.data.DataConfig.
-epochs: 8
+epochs: 16
 batch_size: 16
 lr: 0.001
 weight_decay: 0.0
@@ -18,7 +18,7 @@ val_max_samples: 300
 temperature: 0.002       # DOE softmax temperature, metres
 n_residual_points: 128   # DOE candidate scoring on point subsets (speed)
 n_residual_model_points: 256
-pose_loss_start_epoch: 2 # offsets only before this epoch
+pose_loss_start_epoch: 3 # offsets only before this epoch
 device: auto
 max_steps_per_epoch: null
 log_every: 10
