@@ -1,0 +1,607 @@
+"""``rede/PickClutter-v0``: pick objects one by one out of a cluttered tray, given their poses.
+
+A Gymnasium environment in panda-gym's layout: one :class:`~sim.bullet.Bullet` (its own
+PyBullet client, so vector envs get one client per env), a robot (:mod:`sim.robot`: the
+floating Panda hand or the full arm) and a :class:`~sim.task.PickTask` (the pile, the grasp
+sets, planning and judging picks).  Registered when :mod:`sim` is imported::
+
+    env = gymnasium.make("rede/PickClutter-v0", objects_per_episode=(5, 5), robot="hand")
+
+Episode. ``reset(seed=)`` drops ``objects_per_episode`` objects into the tray
+(:func:`sim.scene.build_scene`) and renders the first observation from an overhead camera
+whose pose is drawn around straight-down per episode.  Each ``step`` is one pick attempt.
+
+Observation (fixed shapes; ``N = objects_per_episode[1]``)::
+
+    rgb          (H, W, 3) uint8
+    depth        (H, W) float32, metres along the optical axis, 0 = no measurement
+    masks        (N, H, W) uint8 visible-instance masks, row i for ids[i]
+    ids          (N,) int64 obj_ids of the visible objects, padded with 0
+    K            (3, 3) float32 intrinsics (YCB-Video's, scaled to W x H)
+    camera_pose  (4, 4) float32 T_world_cam (OpenCV: x right, y down, z forward)
+
+Action (a dict)::
+
+    obj_id  int, the target
+    pose    (4, 4) T_cam_model: the target's estimated pose, model frame -> camera frame;
+            the model frame is the object's mesh frame (sim.objects.load_mesh; datagen's
+            default "mesh" model frame)
+    score   float in [0, 1], optional (recorded only)
+    kind    optional: 0 (default) ``pose`` is an object pose; 1 ``pose`` is a grasp (TCP pose
+            in the camera frame, sim.gripper's convention), for model-free baselines
+
+Step: the target's grasp set is moved by the pose, invalid grasps are filtered where the scene
+is believed to be (:mod:`sim.task`), the best one is executed; reward 1 when the target and
+only it is held above the tray through the hold.  ``info``: ``outcome`` ("success" or one of
+:data:`sim.task.FAILURES`), ``success``, ``failure`` (None on success), ``adds`` (ADD-S of the
+given pose against the truth, metres; None for a grasp action or an invalid pose),
+``target``, ``plan`` (candidates left after each filter), ``timing`` (simulated seconds; wall
+seconds too with ``wall_clock_info``), ``objects_left``, ``removed`` and ``true_poses``
+{obj_id: T_cam_model (4, 4)} of the objects in the tray - the ground truth, documented for
+oracle pose sources (SceneReplica-style), never needed by a real agent.
+
+A well-formed action with an unusable content (obj_id not in the tray, non-finite pose,
+rotation not orthonormal) is a failed step (``no_valid_grasp``, reason in
+``info["invalid_action"]``); an action of the wrong structure raises
+:class:`InvalidActionError`.  Termination: the tray is empty.  Truncation:
+``max_consecutive_failures`` failed picks in a row, or ``max_steps`` steps.
+
+``render_mode="rgb_array"``: :meth:`render` draws the scene and the robot from a fixed oblique
+viewing camera.
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from sim.bullet import Bullet, invert_rigid, pose_to_matrix
+from sim.camera import CameraIntrinsics, look_at
+from sim.config import ConfigError, from_dict
+from sim.errors import UserError
+from sim.grasps import GraspConfig, load_or_build_grasps
+from sim.objects import load_objects, sample_surface_points, select_objects
+from sim.scene import SceneConfig
+from sim.scene_state import SceneItem, SceneState
+from sim.task import (PickConfig, PickTask, dilate, pickable_fraction, prepare_grasp_sets,
+                      scene_cloud)
+
+ENV_ID = "rede/PickClutter-v0"
+ROBOTS = ("hand", "arm")
+ZFAR = 20.0
+PARK = np.array([[1.0, 0, 0, 0], [0, -1.0, 0, 0], [0, 0, -1.0, 1.5], [0, 0, 0, 1.0]])
+
+
+class InvalidActionError(UserError):
+    """An action does not have the structure of the action space; the message says how."""
+
+
+@dataclass
+class PickClutterConfig:
+    """Everything an episode of ``rede/PickClutter-v0`` depends on."""
+    objects: str | None = field(default=None, metadata={
+        "help": "object source: a folder, 'ycb' or 'procedural' (default: $REDE_YCB_DIR, "
+                "else procedural)"})
+    object_names: tuple[str, ...] | None = field(default=None, metadata={
+        "help": "only these objects of the source (ids or names)"})
+    objects_per_episode: tuple[int, int] = field(default=(5, 5), metadata={
+        "help": "inclusive range of objects dropped into the tray"})
+    robot: str = field(default="hand", metadata={
+        "help": "hand: floating Panda hand; arm: the full Panda arm", "choices": ROBOTS})
+    width: int = field(default=320, metadata={"help": "image width, px"})
+    height: int = field(default=240, metadata={"help": "image height, px"})
+    camera_distance: tuple[float, float] = field(default=(0.85, 1.0), metadata={
+        "help": "camera distance range from the tray centre, m"})
+    camera_elevation: tuple[float, float] = field(default=(65.0, 89.0), metadata={
+        "help": "camera elevation range above the tray plane, degrees"})
+    camera_jitter: float = field(default=0.02, metadata={
+        "help": "std of the camera look-at point about the tray centre, m"})
+    min_visible_pixels: int = field(default=40, metadata={
+        "help": "an object with fewer visible pixels is not reported as visible"})
+    depth_noise: bool = field(default=False, metadata={
+        "help": "apply the depth-sensor noise model (sim.noise) to the observed depth"})
+    shading: str = field(default="fast", metadata={
+        "help": "renderer shading: fast or pbr", "choices": ("fast", "pbr")})
+    max_steps: int | None = field(default=None, metadata={
+        "help": "step limit per episode (default: twice the most objects)"})
+    max_consecutive_failures: int = field(default=2, metadata={
+        "help": "failed picks in a row that end (truncate) the episode"})
+    view_distance: float = field(default=1.3, metadata={"help": "viewing camera distance, m"})
+    view_elevation: float = field(default=40.0, metadata={
+        "help": "viewing camera elevation, degrees"})
+    view_azimuth: float = field(default=-130.0, metadata={
+        "help": "viewing camera azimuth about world z, degrees"})
+    wall_clock_info: bool = field(default=False, metadata={
+        "help": "add wall-clock seconds to info['timing'] (then info is not deterministic)"})
+    object_filter: str = field(default="pickable", metadata={
+        "help": "which objects of the source go into the tray: all; graspable (a non-empty "
+                "grasp set); pickable (graspable from above in at least min_pickable of their "
+                "resting poses, weighted by probability: what fits the Panda hand)",
+        "choices": ("all", "graspable", "pickable")})
+    min_pickable: float = field(default=0.9, metadata={
+        "help": "the pickable filter's threshold, a fraction of resting-pose probability"})
+    surface_points: int = field(default=1000, metadata={
+        "help": "model surface points for the ADD-S in info"})
+    scene: SceneConfig = field(default_factory=lambda: SceneConfig(drop_extent=(0.16, 0.16)))
+    grasp: GraspConfig = field(default_factory=GraspConfig)
+    pick: PickConfig = field(default_factory=PickConfig)
+
+    def __post_init__(self):
+        for name, cls in (("scene", SceneConfig), ("grasp", GraspConfig), ("pick", PickConfig)):
+            if isinstance(getattr(self, name), dict):
+                setattr(self, name, from_dict(cls, getattr(self, name), name))
+        if self.robot not in ROBOTS:
+            raise ConfigError(f"robot must be one of {ROBOTS}, got {self.robot!r}")
+        lo, hi = self.objects_per_episode
+        if not 1 <= int(lo) <= int(hi):
+            raise ConfigError(f"objects_per_episode must be (min, max) with 1 <= min <= max, "
+                              f"got {self.objects_per_episode!r}")
+        self.objects_per_episode = (int(lo), int(hi))
+        if self.width < 16 or self.height < 16:
+            raise ConfigError(f"image size must be at least 16 x 16, got {self.width} x {self.height}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ConfigError(f"max_steps must be >= 1, got {self.max_steps!r}")
+        if self.object_filter not in ("all", "graspable", "pickable"):
+            raise ConfigError(f"object_filter must be all, graspable or pickable, got "
+                              f"{self.object_filter!r}")
+        if self.max_consecutive_failures < 1:
+            raise ConfigError(f"max_consecutive_failures must be >= 1, got "
+                              f"{self.max_consecutive_failures!r}")
+        if self.object_names is not None:
+            self.object_names = tuple(str(n) for n in self.object_names)
+        self.scene.objects_per_scene = self.objects_per_episode
+        self.scene.support = "tray"
+
+
+# ----------------------------------------------------------------------- helpers (pure)
+
+def check_pose(T) -> str | None:
+    """Why ``T`` is not a usable rigid transform (4, 4) (None when it is)."""
+    T = np.asarray(T, float)
+    if T.shape != (4, 4):
+        return f"pose must be 4 x 4, got shape {T.shape}"
+    if not np.all(np.isfinite(T)):
+        return "pose has non-finite entries"
+    if not np.allclose(T[3], (0, 0, 0, 1), atol=1e-6):
+        return f"pose's last row must be (0, 0, 0, 1), got {T[3].tolist()}"
+    R = T[:3, :3]
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > 1e-3 or np.linalg.det(R) < 0:
+        return f"pose's rotation is not orthonormal with det +1 (|R^T R - I| = {err:.3g}, " \
+               f"det = {np.linalg.det(R):.3g})"
+    return None
+
+
+def orthonormalize(R: np.ndarray) -> np.ndarray:
+    """The rotation (3, 3) nearest to an almost-orthonormal ``R`` (SVD)."""
+    U, _, Vt = np.linalg.svd(R)
+    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+
+def adds_distance(T_est: np.ndarray, T_true: np.ndarray, points: np.ndarray) -> float:
+    """ADD-S (m): mean over the truly placed model ``points`` (N, 3) of the distance to the
+    nearest point placed by the estimate; poses (4, 4) in one frame (scipy cKDTree)."""
+    from scipy.spatial import cKDTree
+    est = points @ T_est[:3, :3].T + T_est[:3, 3]
+    true = points @ T_true[:3, :3].T + T_true[:3, 3]
+    return float(cKDTree(est).query(true)[0].mean())
+
+
+def overhead_camera(rng: np.random.Generator, cfg: PickClutterConfig,
+                    target: np.ndarray) -> np.ndarray:
+    """(4, 4) T_world_cam looking down at ``target`` (3,) from the configured shell."""
+    dist = rng.uniform(*cfg.camera_distance)
+    elev = np.radians(rng.uniform(*cfg.camera_elevation))
+    azim = rng.uniform(0, 2 * np.pi)
+    look = np.asarray(target, float) + rng.normal(0.0, cfg.camera_jitter, 3) * (1, 1, 0)
+    eye = look + dist * np.array([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim),
+                                  np.sin(elev)])
+    return look_at(eye, look)
+
+
+def robot_items(client, body: int) -> list[SceneItem]:
+    """The visual meshes of a PyBullet ``body`` (a URDF robot) at their current world poses,
+    as scene items the renderer draws (kind "distractor")."""
+    items = []
+    for v in client.getVisualShapeData(body):
+        link, geom, scale, path = v[1], v[2], v[3], v[4].decode()
+        if not path or not Path(path).is_file():
+            continue
+        if link < 0:
+            pos, quat = client.getBasePositionAndOrientation(body)
+            info = client.getDynamicsInfo(body, -1)
+            T_link = pose_to_matrix(pos, quat) @ invert_rigid(pose_to_matrix(info[3], info[4]))
+        else:
+            s = client.getLinkState(body, link, computeForwardKinematics=1)
+            T_link = pose_to_matrix(s[4], s[5])
+        T = T_link @ pose_to_matrix(v[5], v[6])
+        rgba = tuple(float(c) for c in v[7])
+        items.append(SceneItem(kind="distractor", mesh_path=Path(path), pose=T,
+                               scale=tuple(float(s) for s in scale), rgba=rgba))
+    return items
+
+
+class _FixedCenter(SceneState):
+    """A scene whose lights and floor stay centred where the episode's pile started."""
+
+    def __init__(self, items, center):
+        super().__init__(items=items)
+        self._center = np.asarray(center, float)
+
+    def center(self) -> np.ndarray:
+        return self._center.copy()
+
+
+# ----------------------------------------------------------------------- the environment
+
+class PickClutterEnv(gym.Env):
+    """See the module docstring.  Keyword arguments are :class:`PickClutterConfig` fields
+    (or ``config=PickClutterConfig(...)``)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, config: PickClutterConfig | dict | None = None,
+                 render_mode: str | None = None, **overrides):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ConfigError(f"render_mode must be one of {self.metadata['render_modes']}, "
+                              f"got {render_mode!r}")
+        if isinstance(config, PickClutterConfig):
+            from sim.config import to_dict
+            data = to_dict(config)
+        else:
+            data = dict(config or {})
+        data.update(overrides)
+        self.cfg = cfg = from_dict(PickClutterConfig, data, "PickClutterConfig")
+        self.render_mode = render_mode
+
+        objects = load_objects(cfg.objects)
+        if cfg.object_names:
+            objects = select_objects(objects, list(cfg.object_names))
+        grasp_sets = {s.obj_id: load_or_build_grasps(s, cfg.grasp) for s in objects}
+        if cfg.object_filter != "all":
+            objects = [s for s in objects if len(grasp_sets[s.obj_id])]
+        grasp_sets = prepare_grasp_sets(objects, grasp_sets, cfg.pick)
+        self.pickable: dict[int, float] = {}
+        if cfg.object_filter == "pickable":
+            from sim.objects import load_mesh
+            p = cfg.pick
+            self.pickable = {s.obj_id: pickable_fraction(
+                load_mesh(s), grasp_sets[s.obj_id], np.radians(p.max_approach_angle_deg),
+                p.floor_clearance, p.open_margin) for s in objects}
+            objects = [s for s in objects if self.pickable[s.obj_id] >= cfg.min_pickable]
+        if not objects:
+            raise ConfigError(f"no object passes object_filter={cfg.object_filter!r} (pickable "
+                              f"fractions: {self.pickable}): nothing can be picked")
+        self.objects = objects
+        self.specs = {s.obj_id: s for s in objects}
+        self.max_objects = cfg.objects_per_episode[1]
+        self.max_steps = cfg.max_steps or 2 * self.max_objects
+        self.intrinsics = CameraIntrinsics().scaled(cfg.width, cfg.height)
+        self.grasp_sets = {s.obj_id: grasp_sets[s.obj_id] for s in objects}
+
+        H, W, N = cfg.height, cfg.width, self.max_objects
+        max_id = max(self.specs)
+        self.observation_space = spaces.Dict({
+            "rgb": spaces.Box(0, 255, (H, W, 3), np.uint8),
+            "depth": spaces.Box(0.0, ZFAR, (H, W), np.float32),
+            "masks": spaces.Box(0, 1, (N, H, W), np.uint8),
+            "ids": spaces.Box(0, max_id, (N,), np.int64),
+            "K": spaces.Box(-1e5, 1e5, (3, 3), np.float32),
+            "camera_pose": spaces.Box(-10.0, 10.0, (4, 4), np.float32),
+        })
+        low, high = np.full((4, 4), -1.0, np.float32), np.full((4, 4), 1.0, np.float32)
+        low[:3, 3], high[:3, 3] = -5.0, 5.0
+        low[3], high[3] = (0, 0, 0, 1), (0, 0, 0, 1)
+        self.action_space = spaces.Dict({
+            "obj_id": spaces.Discrete(max_id + 1),
+            "pose": spaces.Box(low, high, dtype=np.float32),
+            "score": spaces.Box(0.0, 1.0, (), np.float32),
+            "kind": spaces.Discrete(2),
+        })
+        # created on first reset, in the process that runs the env (vector-env workers)
+        self.bullet: Bullet | None = None
+        self.robot = None
+        self.task: PickTask | None = None
+        self._renderer = None
+        self._points: dict[int, np.ndarray] = {}
+        self._frames: list[np.ndarray] | None = None
+
+    # ---- life cycle
+    def _ensure_sim(self) -> None:
+        if self.bullet is not None:
+            return
+        from sim.robot import FloatingHand, PandaArm
+        self.bullet = Bullet(self.cfg.scene.physics)
+        self.task = PickTask(self.bullet, self.objects, self.grasp_sets, self.cfg.scene,
+                             self.cfg.pick)
+
+        def make_robot():
+            if self.cfg.robot == "hand":
+                return FloatingHand(self.bullet, PARK, speed=self.cfg.grasp.hand_speed)
+            return PandaArm(self.bullet)
+        self._make_robot = make_robot
+
+    def _ensure_renderer(self):
+        if self._renderer is None:
+            os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+            from sim.render import RenderConfig, Renderer
+            self._renderer = Renderer(self.intrinsics, RenderConfig(shading=self.cfg.shading))
+        return self._renderer
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        if self.robot is not None and hasattr(self.robot, "kinematics"):
+            self.robot.kinematics.close()
+        self.robot = None
+        if self.bullet is not None:
+            self.bullet.close()
+            self.bullet = None
+
+    # ---- episode
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._ensure_sim()
+        t0 = time.perf_counter()
+        rng = self.np_random
+        if self.robot is not None and hasattr(self.robot, "kinematics"):
+            self.robot.kinematics.close()
+        state = self.task.reset(rng)              # resets the client: the robot is re-made
+        self.robot = self._make_robot()
+        self._render_seed = int(rng.integers(2**63))
+        self._noise_seed = int(rng.integers(2**63))
+        self._center = state.center()
+        self.T_world_cam = overhead_camera(rng, self.cfg, np.array([0.0, 0.0, self._center[2]]))
+        self._episode_items = list(state.items)
+        self._removed: set[int] = set()
+        self.steps = 0
+        self.failures_in_row = 0
+        t1 = time.perf_counter()
+        obs = self._observe()
+        info = {"objects_left": len(self.task.object_ids), "true_poses": self.true_poses(),
+                "timing": {"sim_seconds": float(self.bullet.time)}}
+        if self.cfg.wall_clock_info:
+            info["timing"].update(scene_wall=t1 - t0, render_wall=time.perf_counter() - t1)
+        return obs, info
+
+    def true_poses(self) -> dict[int, np.ndarray]:
+        """{obj_id: (4, 4) T_cam_model} of every object in the tray (the ground truth)."""
+        T_cam_world = invert_rigid(self.T_world_cam)
+        return {oid: T_cam_world @ self.task.true_pose(oid) for oid in self.task.object_ids}
+
+    # ---- rendering
+    def _scene_view(self, with_robot: bool = False) -> SceneState:
+        """All of the episode's objects, those still in the tray at their poses and the others
+        parked far under the floor (a constant item list keeps the appearance constant)."""
+        items = []
+        for it in self._episode_items:
+            if it.kind == "object":
+                oid = it.spec.obj_id
+                if oid in self.task.bodies:
+                    pose = self.task.true_pose(oid)
+                else:
+                    pose = np.eye(4)
+                    pose[2, 3] = -50.0
+                it = SceneItem(kind="object", mesh_path=it.mesh_path, pose=pose, scale=it.scale,
+                               spec=it.spec, body_id=it.body_id)
+            items.append(it)
+        if with_robot and self.robot is not None:
+            items += robot_items(self.bullet.client, self.robot.body)
+        return _FixedCenter(items, self._center)
+
+    def _observe(self) -> dict:
+        r = self._ensure_renderer()
+        view = self._scene_view()
+        r.set_scene(view, np.random.default_rng(self._render_seed))
+        out = r.render(self.T_world_cam)
+        depth = out.depth
+        if self.cfg.depth_noise:
+            from sim.noise import apply_depth_noise
+            rng = np.random.default_rng([self._noise_seed, self.steps])
+            depth = apply_depth_noise(depth, rng, rgb=out.rgb)
+        H, W, N = self.cfg.height, self.cfg.width, self.max_objects
+        masks = np.zeros((N, H, W), np.uint8)
+        ids = np.zeros(N, np.int64)
+        objs = view.objects
+        counts = np.bincount(out.inst[out.inst >= 0].ravel(), minlength=len(objs))
+        k = 0
+        for i in np.argsort(-counts, kind="stable"):
+            oid = objs[i].spec.obj_id
+            if counts[i] < self.cfg.min_visible_pixels or oid not in self.task.bodies or k >= N:
+                continue
+            masks[k] = out.inst == i
+            ids[k] = oid
+            k += 1
+        self._rgb, self._depth, self._masks, self._ids = out.rgb, depth, masks, ids
+        return {"rgb": out.rgb.copy(), "depth": np.asarray(depth, np.float32).copy(),
+                "masks": masks.copy(), "ids": ids.copy(),
+                "K": self.intrinsics.K.astype(np.float32),
+                "camera_pose": self.T_world_cam.astype(np.float32)}
+
+    def view_camera(self) -> tuple[np.ndarray, np.ndarray]:
+        """(T_world_cam (4, 4), K (3, 3)) of the viewing camera :meth:`render` uses."""
+        cfg = self.cfg
+        e, a = np.radians(cfg.view_elevation), np.radians(cfg.view_azimuth)
+        target = np.array([0.0, 0.0, 0.08])
+        eye = target + cfg.view_distance * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a),
+                                                     np.sin(e)])
+        K = self.intrinsics.K.copy()
+        K[0, 0] *= 0.6
+        K[1, 1] *= 0.6
+        return look_at(eye, target), K
+
+    def render(self):
+        """(H, W, 3) uint8 frame of the scene and the robot from the viewing camera."""
+        if self.render_mode != "rgb_array":
+            return None
+        if self.task is None or self.task.state is None:
+            return np.zeros((self.cfg.height, self.cfg.width, 3), np.uint8)
+        r = self._ensure_renderer()
+        r.set_scene(self._scene_view(with_robot=True), np.random.default_rng(self._render_seed))
+        T, K = self.view_camera()
+        return r.render(T, K).rgb.copy()
+
+    # ---- frames during picks (for videos)
+    def start_recording(self, fps: float = 10.0) -> None:
+        """Collect a :meth:`render` frame every 1/``fps`` simulated seconds from now on
+        (needs ``render_mode="rgb_array"``); :meth:`stop_recording` returns them."""
+        if self.render_mode != "rgb_array":
+            raise ConfigError("recording frames needs render_mode='rgb_array'")
+        self._ensure_sim()
+        self._frames = []
+        every = max(1, int(round(1.0 / (fps * self.bullet.physics.time_step))))
+        step = Bullet.step.__get__(self.bullet)
+        count = [0]
+
+        def recording_step(n: int = 1) -> None:
+            for _ in range(n):
+                step(1)
+                count[0] += 1
+                if count[0] % every == 0 and self._frames is not None and self.task.state is not None:
+                    self._frames.append(self.render())
+        self.bullet.step = recording_step
+
+    def stop_recording(self) -> list[np.ndarray]:
+        frames, self._frames = self._frames or [], None
+        if self.bullet is not None and "step" in vars(self.bullet):
+            del self.bullet.step
+        return frames
+
+    # ---- acting
+    def _parse(self, action) -> tuple[int, np.ndarray, float, int]:
+        if not isinstance(action, dict) or "obj_id" not in action or "pose" not in action:
+            raise InvalidActionError(f"an action is a dict with at least 'obj_id' and 'pose' "
+                                     f"(4 x 4); got {type(action).__name__}"
+                                     f"{' with keys ' + str(sorted(action)) if isinstance(action, dict) else ''}")
+        try:
+            oid = np.asarray(action["obj_id"]).reshape(())
+            pose = np.asarray(action["pose"], dtype=np.float64)
+            score = float(np.asarray(action.get("score", 1.0)).reshape(()))
+            kind = int(np.asarray(action.get("kind", 0)).reshape(()))
+        except (TypeError, ValueError) as e:
+            raise InvalidActionError(f"malformed action: {e}") from None
+        if not np.issubdtype(oid.dtype, np.integer):
+            if not (np.isfinite(oid) and float(oid) == int(oid)):
+                raise InvalidActionError(f"obj_id must be an integer, got {action['obj_id']!r}")
+        if pose.shape != (4, 4):
+            raise InvalidActionError(f"pose must be a 4 x 4 matrix, got shape {pose.shape}")
+        if kind not in (0, 1):
+            raise InvalidActionError(f"kind must be 0 (object pose) or 1 (grasp), got {kind}")
+        return int(oid), pose, score, kind
+
+    def _park(self) -> None:
+        robot = self.robot
+        if self.cfg.robot == "hand":
+            robot.reset(PARK)
+            return
+        robot.open()
+        home = robot.kinematics.forward(np.asarray(robot.rest_pose))
+        home = robot.base_pose @ home
+        T = robot.tcp_pose()
+        up = T.copy()
+        up[2, 3] = max(T[2, 3], home[2, 3])
+        robot.move_tcp(up, max_steps=600)
+        robot.move_tcp(home, max_steps=900)
+        robot.reset(robot.rest_pose)
+
+    def step(self, action):
+        if self.task is None or self.task.state is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        t0 = time.perf_counter()
+        sim0 = self.bullet.time
+        oid, pose, score, kind = self._parse(action)
+        info: dict = {"target": oid, "score": score, "adds": None, "invalid_action": None,
+                      "plan": {}, "lifted": [], "removed": []}
+        problem = self._problem(oid, pose)
+        physics = False
+        if problem is not None:
+            outcome = "no_valid_grasp"
+            info["invalid_action"] = problem
+        else:
+            t_plan = time.perf_counter()
+            plan, info["adds"] = self._plan(oid, pose, kind, with_adds=True)
+            info["plan"] = plan.counts
+            t_exec = time.perf_counter()
+            if plan.T_world_grasp is None:
+                outcome = "no_valid_grasp"
+            else:
+                result = self.task.execute(self.robot, plan.T_world_grasp, oid, plan.width)
+                outcome, info["lifted"] = result.outcome, result.lifted
+                physics = True
+                self._park()
+                info["removed"] = self.task.settle()
+            t_done = time.perf_counter()
+        success = outcome == "success"
+        self.steps += 1
+        self.failures_in_row = 0 if success else self.failures_in_row + 1
+        t_obs = time.perf_counter()
+        obs = self._observe() if physics else self._copy_obs()
+        terminated = not self.task.object_ids
+        truncated = (not terminated) and (self.failures_in_row >= self.cfg.max_consecutive_failures
+                                          or self.steps >= self.max_steps)
+        info.update(outcome=outcome, success=success, failure=None if success else outcome,
+                    objects_left=len(self.task.object_ids), true_poses=self.true_poses(),
+                    timing={"sim_seconds": float(self.bullet.time - sim0)})
+        if self.cfg.wall_clock_info:
+            info["timing"]["step_wall"] = time.perf_counter() - t0
+            info["timing"]["render_wall"] = time.perf_counter() - t_obs
+            if problem is None:
+                info["timing"]["plan_wall"] = t_exec - t_plan
+                info["timing"]["pick_wall"] = t_done - t_exec
+        return obs, float(success), terminated, truncated, info
+
+    def _problem(self, oid: int, pose: np.ndarray) -> str | None:
+        """Why a well-formed action cannot be carried out (None when it can)."""
+        if oid not in self.task.bodies:
+            known = "not in the tray" if oid in self.specs else "not an object of this set"
+            return f"obj_id {oid} is {known}; objects in the tray: {self.task.object_ids}"
+        return check_pose(pose)
+
+    def _plan(self, oid: int, pose: np.ndarray, kind: int, with_adds: bool = False):
+        pose = pose.copy()
+        pose[:3, :3] = orthonormalize(pose[:3, :3])
+        T_world = self.T_world_cam @ pose
+        adds = None
+        if kind == 0:
+            if with_adds:
+                adds = adds_distance(T_world, self.task.true_pose(oid), self._surface(oid))
+            grasps, scores, widths = self.task.candidates(oid, T_world)
+        else:
+            grasps, scores, widths = T_world[None], np.ones(1), None
+        seen = self._ids == oid
+        exclude = dilate(self._masks[seen].any(0), self.cfg.pick.mask_dilation_px) if seen.any() else None
+        cloud = scene_cloud(self._depth, self.intrinsics.K, self.T_world_cam, exclude,
+                            self.cfg.pick.cloud_voxel)
+        robot = self.robot if self.cfg.robot == "arm" else None
+        return self.task.plan(grasps, scores, cloud, robot, widths), adds
+
+    def plan(self, action):
+        """The grasp a step with ``action`` would execute, planned from the observation and the
+        action alone (no physics, no ground truth): a :class:`sim.task.Plan` whose
+        ``T_world_grasp`` is None when the step would fail with ``no_valid_grasp``.  Lets an
+        agent choose a target that it can grasp."""
+        if self.task is None or self.task.state is None:
+            raise gym.error.ResetNeeded("call reset() before plan()")
+        oid, pose, _, kind = self._parse(action)
+        if self._problem(oid, pose) is not None:
+            from sim.task import Plan
+            return Plan(None, {})
+        return self._plan(oid, pose, kind)[0]
+
+    def _copy_obs(self) -> dict:
+        return {"rgb": self._rgb.copy(), "depth": np.asarray(self._depth, np.float32).copy(),
+                "masks": self._masks.copy(), "ids": self._ids.copy(),
+                "K": self.intrinsics.K.astype(np.float32),
+                "camera_pose": self.T_world_cam.astype(np.float32)}
+
+    def _surface(self, oid: int) -> np.ndarray:
+        if oid not in self._points:
+            self._points[oid] = sample_surface_points(self.specs[oid], self.cfg.surface_points).astype(np.float64)
+        return self._points[oid]
+

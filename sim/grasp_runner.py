@@ -1,0 +1,318 @@
+"""``rede grasp``: closed-loop clutter-removal episodes in ``rede/PickClutter-v0``.
+
+    rede grasp --episodes 20 --objects-per-episode 5 --pose-source oracle --json report.json
+    rede grasp --pose-source rede --ckpt runs/x/best.pt --json rede.json --video rede.mp4
+
+Each episode drops a pile into the tray and picks until the tray is empty, two picks in a row
+fail or the step limit is reached (VGN's clutter-removal protocol).  Per step the pose source
+estimates the visible objects, :func:`sim.pose_sources.choose_target` takes the best one that
+the planner can grasp, and the environment executes the pick.
+
+Report (printed, and written as JSON): ``grasp_success_rate`` (successful picks / picks, a
+fraction), ``percent_cleared`` (objects picked / objects dropped, percent), ``episodes`` and
+``picks`` (one record each), ``per_object`` and ``per_failure`` tables, ``adds_bins`` (pick
+success per ADD-S bin of the acted-on pose), ``timing`` (picks per minute, wall clock).  A
+PNG beside the JSON plots success against ADD-S.  ``--video`` saves the viewing camera
+(MP4 through imageio's ffmpeg plugin, else a GIF, said so).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sim.task import FAILURES
+
+ADDS_BINS_MM = (0.0, 5.0, 10.0, 20.0, 40.0, 80.0, float("inf"))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from sim.pose_sources import POLICIES, SOURCES
+    parser.add_argument("--episodes", type=int, default=10, help="episodes to run (default: 10)")
+    parser.add_argument("--objects-per-episode", type=int, nargs="+", default=[5], metavar="N",
+                        help="objects per pile: N, or MIN MAX (default: 5)")
+    parser.add_argument("--pose-source", choices=SOURCES, default="oracle",
+                        help="where poses come from (default: oracle)")
+    parser.add_argument("--ckpt", type=Path, default=None, help="REDE checkpoint (pose source rede)")
+    parser.add_argument("--model-frame", choices=("mesh", "ycbv"), default="mesh",
+                        help="model frame the checkpoint was trained in (default: mesh)")
+    parser.add_argument("--noise-translation", type=float, default=0.01,
+                        help="noisy source: translation error, m (default: 0.01)")
+    parser.add_argument("--noise-rotation", type=float, default=5.0,
+                        help="noisy source: rotation error, degrees (default: 5)")
+    parser.add_argument("--robot", choices=("hand", "arm"), default="hand",
+                        help="floating hand or full Panda arm (default: hand)")
+    parser.add_argument("--objects", default=None, metavar="SRC",
+                        help="object source (default: $REDE_YCB_DIR, else procedural)")
+    parser.add_argument("--object-names", nargs="+", default=None, metavar="NAME",
+                        help="only these objects of the source")
+    parser.add_argument("--target-policy", choices=POLICIES, default="score",
+                        help="which estimated object to pick first (default: score)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of episode 0 (default: 0)")
+    parser.add_argument("--config", type=Path, default=None,
+                        help="YAML with PickClutterConfig fields (section 'env' if present)")
+    parser.add_argument("--json", type=Path, default=None, help="write the report here")
+    parser.add_argument("--plot", type=Path, default=None,
+                        help="success-vs-ADD-S plot (default: beside --json, *_adds.png)")
+    parser.add_argument("--video", type=Path, default=None, help="save a video (mp4 or gif)")
+    parser.add_argument("--video-episodes", type=int, default=1,
+                        help="episodes recorded in the video (default: 1)")
+    parser.add_argument("--device", default="cpu", help="torch device of the rede source")
+    parser.add_argument("--quiet", action="store_true", help="no per-pick lines")
+
+
+# ----------------------------------------------------------------------- episodes
+
+def run_episode(env, source, seed: int, policy: str = "score", log=None) -> tuple[dict, list[dict]]:
+    """One clutter-removal episode of ``env`` (a PickClutterEnv) with ``source``: the
+    episode record and its pick records."""
+    from sim.pose_sources import choose_target, make_action
+    base = env.unwrapped
+    obs, info = env.reset(seed=seed)
+    n0 = info["objects_left"]
+    picks: list[dict] = []
+    t0 = time.perf_counter()
+    end = "step_limit"
+    while True:
+        estimates = source.estimate(obs, info)
+
+        def feasible(i: int) -> bool:
+            T, s = estimates[i]
+            return base.plan(make_action(i, T, s, source.kind)).T_world_grasp is not None
+        target = choose_target(estimates, obs, policy, feasible)
+        if target is None:
+            action = make_action(0, np.eye(4), 0.0)
+        else:
+            T, s = estimates[target]
+            action = make_action(target, T, s, source.kind)
+        tp = time.perf_counter()
+        obs, reward, terminated, truncated, info = env.step(action)
+        rec = {"episode_seed": seed, "step": len(picks), "obj_id": int(action["obj_id"]),
+               "object": base.specs[target].name if target is not None else None,
+               "outcome": info["outcome"], "success": bool(info["success"]),
+               "adds": info["adds"], "score": float(action["score"]),
+               "sim_seconds": info["timing"]["sim_seconds"],
+               "wall_seconds": time.perf_counter() - tp}
+        picks.append(rec)
+        if log is not None:
+            adds = "-" if rec["adds"] is None else f"{rec['adds'] * 1000:.1f} mm"
+            log(f"  seed {seed} pick {rec['step']}: {rec['object']} -> {rec['outcome']} "
+                f"(ADD-S {adds})")
+        if terminated or truncated:
+            end = "cleared" if terminated else (
+                "failures" if base.failures_in_row >= base.cfg.max_consecutive_failures else "step_limit")
+            break
+    picked = sum(p["success"] for p in picks)
+    ep = {"seed": seed, "objects": n0, "picked": picked, "picks": len(picks),
+          "cleared": picked / n0 if n0 else 1.0, "end": end,
+          "wall_seconds": time.perf_counter() - t0}
+    return ep, picks
+
+
+def summarize(episodes: list[dict], picks: list[dict], source: str, robot: str) -> dict:
+    """The report (see the module docstring) from episode and pick records."""
+    n = len(picks)
+    succ = sum(p["success"] for p in picks)
+    dropped = sum(e["objects"] for e in episodes)
+    picked = sum(e["picked"] for e in episodes)
+    per_object: dict[str, dict] = {}
+    for p in picks:
+        if p["object"] is None:
+            continue
+        row = per_object.setdefault(p["object"], {"picks": 0, "successes": 0})
+        row["picks"] += 1
+        row["successes"] += int(p["success"])
+    for row in per_object.values():
+        row["success_rate"] = row["successes"] / row["picks"]
+    per_failure = {f: {"count": sum(p["outcome"] == f for p in picks)} for f in FAILURES}
+    for row in per_failure.values():
+        row["fraction_of_picks"] = row["count"] / n if n else 0.0
+    bins = []
+    for lo, hi in zip(ADDS_BINS_MM[:-1], ADDS_BINS_MM[1:]):
+        sel = [p for p in picks if p["adds"] is not None and lo <= p["adds"] * 1000 < hi]
+        bins.append({"adds_mm_min": lo, "adds_mm_max": None if np.isinf(hi) else hi,
+                     "picks": len(sel), "successes": sum(p["success"] for p in sel),
+                     "success_rate": (sum(p["success"] for p in sel) / len(sel)) if sel else None})
+    wall = sum(p["wall_seconds"] for p in picks)
+    sim_s = sum(p["sim_seconds"] for p in picks)
+    return {
+        "pose_source": source, "robot": robot,
+        "grasp_success_rate": succ / n if n else 0.0,
+        "percent_cleared": 100.0 * picked / dropped if dropped else 0.0,
+        "n_episodes": len(episodes), "n_picks": n, "n_successes": succ,
+        "objects_dropped": dropped, "objects_picked": picked,
+        "per_object": dict(sorted(per_object.items())), "per_failure": per_failure,
+        "adds_bins": bins,
+        "timing": {"pick_wall_seconds": wall, "pick_sim_seconds": sim_s,
+                   "picks_per_minute": 60.0 * n / wall if wall else 0.0},
+        "episodes": episodes, "picks": picks,
+    }
+
+
+def format_report(rep: dict) -> str:
+    """Human-readable tables of a report."""
+    lines = [f"pose source {rep['pose_source']}, robot {rep['robot']}: "
+             f"{rep['n_episodes']} episodes, {rep['n_picks']} picks",
+             f"grasp success rate {rep['grasp_success_rate']:.3f}   "
+             f"percent cleared {rep['percent_cleared']:.1f} %   "
+             f"{rep['timing']['picks_per_minute']:.1f} picks/min",
+             "", f"{'object':26s} {'picks':>6s} {'success':>8s}"]
+    for name, row in rep["per_object"].items():
+        lines.append(f"{name:26s} {row['picks']:6d} {row['success_rate']:8.2f}")
+    lines += ["", f"{'failure':24s} {'count':>6s} {'of picks':>9s}"]
+    for name, row in rep["per_failure"].items():
+        lines.append(f"{name:24s} {row['count']:6d} {row['fraction_of_picks']:9.2f}")
+    lines += ["", f"{'ADD-S bin (mm)':24s} {'picks':>6s} {'success':>8s}"]
+    for b in rep["adds_bins"]:
+        hi = "inf" if b["adds_mm_max"] is None else f"{b['adds_mm_max']:g}"
+        rate = "-" if b["success_rate"] is None else f"{b['success_rate']:.2f}"
+        lines.append(f"{b['adds_mm_min']:g}-{hi:<19s} {b['picks']:6d} {rate:>8s}")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------- outputs
+
+def _atomic(path: Path, suffix: str):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}-", suffix=suffix)
+    os.close(fd)
+    return Path(tmp)
+
+
+def write_json(rep: dict, path: Path) -> None:
+    tmp = _atomic(path, ".json")
+    try:
+        tmp.write_text(json.dumps(rep, indent=2))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def plot_adds(rep: dict, path: Path) -> Path:
+    """Bar chart of pick success rate per ADD-S bin (pick counts on the bars)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    bins = rep["adds_bins"]
+    labels = [f"{b['adds_mm_min']:g}-{'inf' if b['adds_mm_max'] is None else format(b['adds_mm_max'], 'g')}"
+              for b in bins]
+    rates = [b["success_rate"] or 0.0 for b in bins]
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
+    bars = ax.bar(labels, rates, color="tab:blue")
+    for bar, b in zip(bars, bins):
+        ax.text(bar.get_x() + bar.get_width() / 2, bar.get_height() + 0.02, f"n={b['picks']}",
+                ha="center", fontsize=8)
+    ax.set_ylim(0, 1.15)
+    ax.set_xlabel("ADD-S of the pose acted on (mm)")
+    ax.set_ylabel("pick success rate")
+    ax.set_title(f"{rep['pose_source']} / {rep['robot']}: success "
+                 f"{rep['grasp_success_rate']:.2f}, cleared {rep['percent_cleared']:.0f} %")
+    fig.tight_layout()
+    tmp = _atomic(path, ".png")
+    try:
+        fig.savefig(tmp)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def write_video(frames: list[np.ndarray], path: Path, fps: float = 10.0) -> Path:
+    """MP4 (or any format imageio's ffmpeg plugin writes); a GIF at ``path.with_suffix('.gif')``
+    when that plugin is missing.  Returns the path written."""
+    import imageio.v2 as imageio
+    if not frames:
+        frames = [np.zeros((16, 16, 3), np.uint8)]
+    try:
+        import imageio_ffmpeg  # noqa: F401
+        out = path
+    except ImportError:
+        out = path.with_suffix(".gif")
+    tmp = _atomic(out, out.suffix)
+    try:
+        if out.suffix == ".gif":
+            imageio.mimsave(tmp, frames, duration=1000.0 / fps, loop=0)
+        else:
+            imageio.mimsave(tmp, frames, fps=fps)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return out
+
+
+# ----------------------------------------------------------------------- CLI
+
+def _env_config(args):
+    from sim.config import load_yaml
+    from sim.env import PickClutterConfig
+    data = {}
+    if args.config is not None:
+        data = load_yaml(args.config)
+        data = data.get("env", data) if isinstance(data.get("env"), dict) else data
+    n = args.objects_per_episode
+    if len(n) not in (1, 2):
+        from sim.config import ConfigError
+        raise ConfigError(f"--objects-per-episode takes N or MIN MAX, got {n}")
+    data["objects_per_episode"] = (n[0], n[-1])
+    data["robot"] = args.robot
+    if args.objects is not None:
+        data["objects"] = args.objects
+    if args.object_names:
+        data["object_names"] = tuple(args.object_names)
+    data["wall_clock_info"] = True
+    from sim.config import from_dict
+    return from_dict(PickClutterConfig, data, str(args.config or "rede grasp"))
+
+
+def run(args: argparse.Namespace) -> int:
+    from sim.config import ConfigError
+    from sim.env import PickClutterEnv
+    from sim.pose_sources import make_pose_source
+    if args.episodes < 1:
+        raise ConfigError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.pose_source == "rede" and args.ckpt is None:
+        raise ConfigError("--pose-source rede needs --ckpt CKPT")
+    if args.ckpt is not None and not args.ckpt.is_file():
+        raise ConfigError(f"checkpoint not found: {args.ckpt}")
+    cfg = _env_config(args)
+    env = PickClutterEnv(cfg, render_mode="rgb_array" if args.video else None)
+    try:
+        source = make_pose_source(args.pose_source, env.objects, args.ckpt, args.noise_translation,
+                                  args.noise_rotation, args.seed, args.model_frame, args.device)
+        log = None if args.quiet else print
+        episodes, picks, frames = [], [], []
+        for k in range(args.episodes):
+            record = args.video is not None and k < args.video_episodes
+            if record:
+                env.start_recording(fps=10.0)
+            ep, ps = run_episode(env, source, args.seed + k, args.target_policy, log)
+            if record:
+                frames += env.stop_recording()
+                frames.append(env.render())
+            episodes.append(ep)
+            picks += ps
+            if log:
+                log(f"episode {k + 1}/{args.episodes} (seed {ep['seed']}): {ep['picked']}/"
+                    f"{ep['objects']} picked in {ep['picks']} picks, ended: {ep['end']}")
+    finally:
+        env.close()
+    rep = summarize(episodes, picks, args.pose_source, args.robot)
+    print(format_report(rep))
+    if args.json is not None:
+        write_json(rep, args.json)
+        print(f"report: {args.json}")
+    plot = args.plot or (args.json.with_name(args.json.stem + "_adds.png") if args.json else None)
+    if plot is not None:
+        plot_adds(rep, plot)
+        print(f"ADD-S plot: {plot}")
+    if args.video is not None:
+        out = write_video(frames, args.video)
+        note = "" if out == args.video else " (imageio's ffmpeg plugin is missing: GIF instead)"
+        print(f"video: {out}{note}")
+    return 0

@@ -1,0 +1,501 @@
+"""The pick-from-clutter task: which grasps are valid, how a pick runs, how it is judged.
+
+Kept apart from the robot (:mod:`sim.robot`) and the PyBullet wrapper (:mod:`sim.bullet`), in
+the manner of panda-gym's ``Task``: the environment (:mod:`sim.env`) owns a :class:`Bullet`,
+a robot and a :class:`PickTask`, and asks the task to build the pile, to plan a grasp from
+what the agent believes, to execute it with the robot and to judge the result.
+
+Frames. World: metres, z up, the tray centred on the origin (:mod:`sim.scene`).  An object's
+*model frame* is its mesh frame (:func:`sim.objects.load_mesh`, the frame of the BOP models
+that datagen writes with its default ``frame="mesh"``).  Grasps follow :mod:`sim.gripper`:
+(4, 4) TCP poses, +z approaching, x closing.
+
+Planning (:meth:`PickTask.plan`): the target's grasp set moved by the *estimated* object pose,
+then the grasps that approach more than ``max_approach_angle_deg`` from straight down, whose
+hand boxes (swept back to the pre-grasp) would hit the scene *as observed* - the depth point
+cloud without the target's own mask pixels - or reach below the tray floor, or that the robot
+cannot reach, are dropped; the best remaining one (grasp-set score, then verticality) is run.
+
+Execution (:meth:`PickTask.execute`): pre-grasp ``pregrasp_distance`` back along the approach
+(the floating hand is put there, the arm moves there), approach, close, lift ``lift_height``
+along world +z, hold ``hold_seconds``.  Outcome: ``"success"`` when the target, and no other
+object, is above its start by at least half the lift and touched by the hand throughout the
+hold; else one of :data:`FAILURES`.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim.bullet import Bullet
+from sim.config import ConfigError
+from sim.grasps import GraspSet
+from sim.gripper import MAX_WIDTH, GripperGeometry, points_in_boxes
+from sim.objects import ObjectSpec
+from sim.robot import FloatingHand
+from sim.scene import SUPPORTS, SceneConfig, build_scene
+from sim.scene_state import SceneItem, SceneState
+
+FAILURES = ("no_valid_grasp", "collision_on_approach", "missed", "slipped", "wrong_object")
+OUTCOMES = ("success",) + FAILURES
+
+
+@dataclass
+class PickConfig:
+    """How a pick is planned and executed."""
+    max_approach_angle_deg: float = field(default=60.0, metadata={
+        "help": "largest angle between a grasp's approach and straight down, degrees"})
+    pregrasp_distance: float = field(default=0.1, metadata={
+        "help": "the pre-grasp is this far back along the approach, m"})
+    lift_height: float = field(default=0.2, metadata={"help": "lift after closing, m"})
+    hold_seconds: float = field(default=1.0, metadata={"help": "hold after the lift, s"})
+    close_force: float = field(default=40.0, metadata={"help": "finger closing force, N"})
+    collision_margin: float = field(default=0.003, metadata={
+        "help": "clearance, m, the hand boxes keep from observed scene points"})
+    floor_clearance: float = field(default=0.002, metadata={
+        "help": "clearance, m, the hand boxes keep above the tray floor"})
+    cloud_voxel: float = field(default=0.004, metadata={
+        "help": "voxel size, m, the observed point cloud is thinned to for collision checks"})
+    mask_dilation_px: int = field(default=2, metadata={
+        "help": "the target's mask is grown by this many pixels before its points are removed"})
+    approach_tolerance: float = field(default=0.01, metadata={
+        "help": "an approach ending farther than this (m) from the grasp was blocked"})
+    open_margin: float = field(default=0.03, metadata={
+        "help": "the fingers open to the grasp's width plus this, m (capped at the full "
+                "opening); a grasp without a known width opens fully"})
+    approach_variants: int = field(default=12, metadata={
+        "help": "each verified grasp also counts turned about its closing axis to this many "
+                "evenly spaced approaches (same contacts), those clear of the object (0: off)"})
+    variant_score: float = field(default=0.9, metadata={
+        "help": "score factor of those turned variants (verified grasps rank first)"})
+    max_reach_checks: int = field(default=16, metadata={
+        "help": "most candidates checked for reachability (arm IK) per pick"})
+    settle_seconds: float = field(default=1.5, metadata={
+        "help": "simulated seconds the pile may take to come to rest after a pick"})
+
+    def __post_init__(self):
+        if not 0 < self.max_approach_angle_deg <= 180:
+            raise ConfigError(f"max_approach_angle_deg must be in (0, 180], got "
+                              f"{self.max_approach_angle_deg!r}")
+        for name in ("pregrasp_distance", "lift_height", "close_force", "cloud_voxel",
+                     "approach_tolerance", "settle_seconds"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("hold_seconds", "collision_margin", "floor_clearance", "mask_dilation_px"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if int(self.approach_variants) != self.approach_variants or self.approach_variants < 0:
+            raise ConfigError(f"approach_variants must be an integer >= 0, got "
+                              f"{self.approach_variants!r}")
+        if not 0 < self.variant_score <= 1:
+            raise ConfigError(f"variant_score must be in (0, 1], got {self.variant_score!r}")
+        if int(self.max_reach_checks) != self.max_reach_checks or self.max_reach_checks < 1:
+            raise ConfigError(f"max_reach_checks must be an integer >= 1, got "
+                              f"{self.max_reach_checks!r}")
+
+
+# ----------------------------------------------------------------------- geometry (pure)
+
+def approach_angles(T_world_grasp: np.ndarray) -> np.ndarray:
+    """(G,) angle (rad) between each grasp's approach +z and world -z; T (G, 4, 4)."""
+    return np.arccos(np.clip(-np.asarray(T_world_grasp)[..., 2, 2], -1.0, 1.0))
+
+
+def swept_hand_boxes(gripper: GripperGeometry, width: float, approach: float
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Centres (3, 3) and half sizes (3, 3) of the open hand's boxes (TCP frame) swept back
+    along -z by ``approach`` m: the volume the hand passes through from the pre-grasp."""
+    centers, halves = gripper.boxes(width)
+    centers[:, 2] -= approach / 2
+    halves[:, 2] += approach / 2
+    return centers, halves
+
+
+def hand_hits_points(T_world_grasp: np.ndarray, points: np.ndarray,
+                     gripper: GripperGeometry | None = None, width=MAX_WIDTH,
+                     approach: float = 0.1, margin: float = 0.003) -> np.ndarray:
+    """Which grasps (G, 4, 4) would sweep the hand, fingers ``width`` apart (scalar or (G,)),
+    through any of ``points`` (N, 3) (world frame): (G,) bool."""
+    gripper = gripper or GripperGeometry()
+    T = np.asarray(T_world_grasp, float).reshape(-1, 4, 4)
+    widths = np.broadcast_to(np.asarray(width, float), (len(T),))
+    pts = np.asarray(points, np.float32).reshape(-1, 3)
+    hit = np.zeros(len(T), bool)
+    if not len(pts):
+        return hit
+    for i in range(len(T)):
+        centers, halves = swept_hand_boxes(gripper, widths[i], approach)
+        reach = float(np.linalg.norm(np.abs(centers) + halves + margin, axis=1).max())
+        d = pts - T[i, :3, 3].astype(np.float32)
+        near = d[np.einsum("nk,nk->n", d, d) <= reach ** 2]
+        hit[i] = points_in_boxes(near @ T[i, :3, :3].astype(np.float32), centers, halves,
+                                 margin).any()
+    return hit
+
+
+def hand_below(T_world_grasp: np.ndarray, z_floor: float,
+               gripper: GripperGeometry | None = None, width=MAX_WIDTH) -> np.ndarray:
+    """Which grasps (G, 4, 4) put a corner of the hand's boxes, fingers ``width`` apart
+    (scalar or (G,)), below ``z_floor``: (G,) bool."""
+    gripper = gripper or GripperGeometry()
+    T = np.asarray(T_world_grasp, float).reshape(-1, 4, 4)
+    widths = np.broadcast_to(np.asarray(width, float), (len(T),))
+    corners = np.stack([gripper.corners(w).reshape(-1, 3) for w in widths]) if len(T) \
+        else np.zeros((0, 24, 3))                                           # (G, 24, 3)
+    z = np.einsum("gk,gck->gc", T[:, 2, :3], corners) + T[:, 2, 3:4]
+    return z.min(1) < z_floor
+
+
+def turn_about_closing_axis(T_obj_grasp: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Grasps (G, 4, 4) turned about their own closing axis x by each of ``angles`` (A,) rad:
+    (G, A, 4, 4), same contacts, other approach directions."""
+    c, s = np.cos(angles), np.sin(angles)
+    Rx = np.zeros((len(angles), 4, 4))
+    Rx[:, 0, 0], Rx[:, 3, 3] = 1.0, 1.0
+    Rx[:, 1, 1], Rx[:, 1, 2], Rx[:, 2, 1], Rx[:, 2, 2] = c, -s, s, c
+    return np.asarray(T_obj_grasp, float)[:, None] @ Rx[None]
+
+
+def expand_grasp_set(gs: GraspSet, mesh, n_angles: int, score_factor: float = 0.9,
+                     approach: float = 0.1, margin: float = 0.002, open_margin: float = 0.03
+                     ) -> GraspSet:
+    """``gs`` plus its grasps turned about their closing axes to ``n_angles`` evenly spaced
+    approaches (:func:`turn_about_closing_axis`) whose opened hand, swept back ``approach``
+    m, stays clear of ``mesh`` (:func:`sim.grasps.filter_collision`); the variants score
+    ``score_factor`` times their parent.  Verified grasps first."""
+    if n_angles < 1 or not len(gs):
+        return gs
+    from sim.grasps import filter_collision
+    angles = np.arange(1, n_angles) * (2 * np.pi / n_angles)
+    T = turn_about_closing_axis(gs.T_obj_grasp, angles).reshape(-1, 4, 4)
+    w = np.repeat(gs.widths, len(angles))
+    sc = np.repeat(gs.scores, len(angles)) * score_factor
+    free = np.zeros(len(T), bool)
+    for opening in np.unique(np.round(np.minimum(w + open_margin, MAX_WIDTH), 3)):
+        sel = np.isclose(np.round(np.minimum(w + open_margin, MAX_WIDTH), 3), opening)
+        free[sel] = filter_collision(T[sel], mesh, width=float(opening), approach=approach,
+                                     margin=margin)
+    return GraspSet(np.concatenate([gs.T_obj_grasp, T[free]]), np.concatenate([gs.widths, w[free]]),
+                    np.concatenate([gs.scores, sc[free]]),
+                    dict(gs.stats, variants=int(free.sum())))
+
+
+def pickable_fraction(mesh, grasp_set: GraspSet, max_angle: float, floor_clearance: float = 0.002,
+                      open_margin: float = 0.03, min_probability: float = 0.02) -> float:
+    """Probability mass of the resting poses of ``mesh`` alone on a floor (trimesh's
+    quasi-static stable poses) in which ``grasp_set`` has a grasp within ``max_angle`` rad of
+    straight down whose hand stays ``floor_clearance`` above the floor: how often the object
+    can be picked at all once the pile around it is gone."""
+    import trimesh
+    if not len(grasp_set):
+        return 0.0
+    poses, prob = trimesh.poses.compute_stable_poses(mesh.convex_hull, n_samples=1)
+    prob = np.asarray(prob, float)
+    keep = prob >= min_probability
+    poses, prob = np.asarray(poses)[keep], prob[keep]
+    if not len(prob):
+        return 0.0
+    opening = np.minimum(np.asarray(grasp_set.widths) + open_margin, MAX_WIDTH)
+    ok = 0.0
+    for T, p in zip(poses, prob):
+        G = T @ grasp_set.T_obj_grasp
+        good = (approach_angles(G) <= max_angle) & ~hand_below(G, floor_clearance, width=opening)
+        ok += p * bool(good.any())
+    return float(ok / prob.sum())
+
+
+def prepare_grasp_sets(objects: list[ObjectSpec], grasp_sets: dict[int, GraspSet],
+                       cfg: PickConfig) -> dict[int, GraspSet]:
+    """The grasp sets planning uses: each verified set with its turned variants
+    (:func:`expand_grasp_set`, ``cfg.approach_variants``)."""
+    from sim.objects import load_mesh
+    if cfg.approach_variants < 1:
+        return dict(grasp_sets)
+    return {s.obj_id: expand_grasp_set(grasp_sets[s.obj_id], load_mesh(s), cfg.approach_variants,
+                                       cfg.variant_score, cfg.pregrasp_distance,
+                                       open_margin=cfg.open_margin) for s in objects}
+
+
+def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """One point (the first) per occupied ``voxel``-sized cell: (N, 3) -> (M, 3)."""
+    points = np.asarray(points)
+    if not len(points):
+        return points.reshape(0, 3)
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return points[np.sort(first)]
+
+
+def scene_cloud(depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
+                exclude: np.ndarray | None = None, voxel: float = 0.004) -> np.ndarray:
+    """World points (M, 3) of the valid depth pixels (H, W) outside the ``exclude`` mask
+    (H, W) bool, thinned to one per ``voxel``."""
+    from sim.camera import backproject
+    keep = None if exclude is None else ~np.asarray(exclude, bool)
+    pts = backproject(np.asarray(depth), K, keep)
+    pts = pts @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+    return voxel_downsample(pts, voxel)
+
+
+def box_surface_points(half: np.ndarray, spacing: float) -> np.ndarray:
+    """Points (M, 3) on the surface of a box of half sizes ``half`` (3,) centred on the
+    origin, on a grid of about ``spacing`` m."""
+    half = np.asarray(half, float)
+    out = []
+    for axis in range(3):
+        u, v = [a for a in range(3) if a != axis]
+        gu = np.linspace(-half[u], half[u], max(2, int(np.ceil(2 * half[u] / spacing)) + 1))
+        gv = np.linspace(-half[v], half[v], max(2, int(np.ceil(2 * half[v] / spacing)) + 1))
+        U, V = np.meshgrid(gu, gv, indexing="ij")
+        for sign in (-1.0, 1.0):
+            p = np.zeros((U.size, 3))
+            p[:, u], p[:, v], p[:, axis] = U.ravel(), V.ravel(), sign * half[axis]
+            out.append(p)
+    return np.concatenate(out)
+
+
+def body_box_points(client, body: int, spacing: float = 0.005) -> np.ndarray:
+    """World points (M, 3) on the box collision shapes of a fixed ``body`` (the tray)."""
+    import pybullet
+    from sim.bullet import pose_to_matrix
+    T_body = pose_to_matrix(*client.getBasePositionAndOrientation(body))
+    out = [np.zeros((0, 3))]
+    for shape in client.getCollisionShapeData(body, -1):
+        if shape[2] != pybullet.GEOM_BOX:
+            continue
+        T = T_body @ pose_to_matrix(shape[5], shape[6])
+        p = box_surface_points(np.asarray(shape[3]) / 2, spacing)
+        out.append(p @ T[:3, :3].T + T[:3, 3])
+    return np.concatenate(out)
+
+
+def dilate(mask: np.ndarray, pixels: int) -> np.ndarray:
+    """(H, W) bool mask grown by ``pixels`` (square structuring element)."""
+    if pixels <= 0:
+        return np.asarray(mask, bool)
+    import cv2
+    k = np.ones((2 * pixels + 1, 2 * pixels + 1), np.uint8)
+    return cv2.dilate(np.asarray(mask, np.uint8), k).astype(bool)
+
+
+def rank_grasps(T_world_grasp: np.ndarray, scores: np.ndarray) -> np.ndarray:
+    """Indices of the grasps, best first: grasp-set score, then the most vertical approach."""
+    return np.lexsort((approach_angles(T_world_grasp), -np.round(np.asarray(scores, float), 3)))
+
+
+def translate(T: np.ndarray, local=None, world=None) -> np.ndarray:
+    """(4, 4) ``T`` moved by ``local`` (in its own frame) and/or ``world`` offsets (3,)."""
+    out = np.array(T, float)
+    if local is not None:
+        out[:3, 3] += out[:3, :3] @ np.asarray(local, float)
+    if world is not None:
+        out[:3, 3] += np.asarray(world, float)
+    return out
+
+
+# ----------------------------------------------------------------------- results
+
+@dataclass
+class Plan:
+    """What planning chose: the grasp (or None), the finger opening for it (m), and how many
+    candidates each filter left."""
+    T_world_grasp: np.ndarray | None
+    counts: dict
+    width: float = MAX_WIDTH
+
+
+@dataclass
+class PickResult:
+    outcome: str                        # one of OUTCOMES
+    lifted: list[int]                   # obj_ids above their start at the end of the hold
+    sim_seconds: float = 0.0
+    wall_seconds: float = 0.0
+
+
+# ----------------------------------------------------------------------- the task
+
+class PickTask:
+    """The objects in the tray, their grasp sets, and the rules of a pick.
+
+    ``objects`` the object set (specs keyed by ``obj_id`` inside), ``grasp_sets``
+    {obj_id: :class:`GraspSet`} in each object's mesh frame, as planning uses them (see
+    :func:`prepare_grasp_sets`).
+    """
+
+    def __init__(self, bullet: Bullet, objects: list[ObjectSpec], grasp_sets: dict[int, GraspSet],
+                 scene_cfg: SceneConfig, cfg: PickConfig | None = None):
+        if scene_cfg.support != "tray":
+            raise ConfigError(f"the pick task needs support='tray', got {scene_cfg.support!r}")
+        self.bullet, self.scene_cfg = bullet, scene_cfg
+        self.cfg = cfg or PickConfig()
+        self.specs = {s.obj_id: s for s in objects}
+        self.grasp_sets = grasp_sets
+        self.support = SUPPORTS[scene_cfg.support]
+        self.gripper = GripperGeometry()
+        self.state: SceneState | None = None
+        self.bodies: dict[int, int] = {}           # obj_id -> body id, objects in the tray
+        self.initial_ids: list[int] = []
+        self.reach_tolerance = 0.005             # m, IK residual of a reachable arm pose
+
+    # ---- scene
+    def reset(self, rng: np.random.Generator) -> SceneState:
+        """Build a settled pile (:func:`sim.scene.build_scene`) and track its objects."""
+        self.state = build_scene(self.bullet, list(self.specs.values()), self.scene_cfg, rng)
+        self.bodies = {it.spec.obj_id: it.body_id for it in self.state.objects}
+        self.initial_ids = list(self.bodies)
+        self.tray_body = next(it.body_id for it in self.state.items if it.kind == "support")
+        self.tray_points = body_box_points(self.bullet.client, self.tray_body)
+        return self.state
+
+    @property
+    def object_ids(self) -> list[int]:
+        """obj_ids of the objects still in the tray, in pile order."""
+        return list(self.bodies)
+
+    def true_pose(self, obj_id: int) -> np.ndarray:
+        """(4, 4) T_world_model of an object in the tray (model frame = mesh frame)."""
+        return self.bullet.get_mesh_pose(self.bodies[obj_id])
+
+    def items(self) -> list[SceneItem]:
+        """Support items and the objects still in the tray at their current poses."""
+        out = [it for it in self.state.items if it.kind != "object"]
+        for it in self.state.objects:
+            oid = it.spec.obj_id
+            if oid in self.bodies:
+                out.append(SceneItem(kind="object", mesh_path=it.mesh_path, pose=self.true_pose(oid),
+                                     scale=it.scale, spec=it.spec, body_id=it.body_id))
+        return out
+
+    def remove(self, obj_id: int) -> None:
+        self.bullet.remove_body(self.bodies.pop(obj_id))
+
+    def settle(self, max_seconds: float | None = None) -> list[int]:
+        """Step until the objects rest (or ``max_seconds``); remove and return the obj_ids of
+        objects that left the tray (below its floor or outside its footprint)."""
+        b, cfg = self.bullet, self.scene_cfg
+        max_seconds = self.cfg.settle_seconds if max_seconds is None else max_seconds
+        ids = self.object_ids
+        if ids:
+            bodies = [self.bodies[i] for i in ids]
+            n = max(1, int(round(cfg.check_interval / b.physics.time_step)))
+            for _ in range(max(1, int(max_seconds / (n * b.physics.time_step)))):
+                b.step(n)
+                lin, ang = b.velocities(bodies)
+                if (np.linalg.norm(lin, axis=1) < cfg.max_linear_velocity).all() and \
+                        (np.linalg.norm(ang, axis=1) < cfg.max_angular_velocity).all():
+                    break
+        gone = []
+        for oid in ids:
+            p = b.positions([self.bodies[oid]])[0]
+            if p[2] < self.support.surface_z - cfg.floor_tolerance or \
+                    np.any(np.abs(p[:2]) > np.asarray(self.support.half_extent) + 0.02):
+                self.remove(oid)
+                gone.append(oid)
+        return gone
+
+    # ---- planning
+    def candidates(self, obj_id: int, T_world_obj: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The grasp set of ``obj_id`` placed at the (believed) pose (4, 4): world grasps
+        (G, 4, 4), their scores (G,) and finger openings (G,) m."""
+        gs = self.grasp_sets.get(obj_id)
+        if gs is None or not len(gs):
+            return np.zeros((0, 4, 4)), np.zeros(0), np.zeros(0)
+        opening = np.minimum(np.asarray(gs.widths, float) + self.cfg.open_margin, MAX_WIDTH)
+        return np.asarray(T_world_obj, float) @ gs.T_obj_grasp, np.asarray(gs.scores, float), opening
+
+    def plan(self, T_world_grasps: np.ndarray, scores: np.ndarray, cloud: np.ndarray,
+             robot=None, widths=None) -> Plan:
+        """Filter candidate grasps (G, 4, 4) against the observed ``cloud`` (N, 3) (the scene
+        without the target) and the tray's known walls, and pick the best one (see the module
+        docstring); the arm (``robot`` with ``solve``) must reach the grasp, its pre-grasp and
+        its lift."""
+        cfg = self.cfg
+        cloud = np.concatenate([np.asarray(cloud, float).reshape(-1, 3), self.tray_points])
+        T = np.asarray(T_world_grasps, float).reshape(-1, 4, 4)
+        W = np.broadcast_to(np.asarray(MAX_WIDTH if widths is None else widths, float), (len(T),))
+        counts = {"candidates": int(len(T))}
+        ok = approach_angles(T) <= np.radians(cfg.max_approach_angle_deg)
+        counts["vertical"] = int(ok.sum())
+        floor = self.support.surface_z + cfg.floor_clearance
+        ok[ok] &= ~hand_below(T[ok], floor, self.gripper, W[ok])
+        counts["above_floor"] = int(ok.sum())
+        ok[ok] &= ~hand_hits_points(T[ok], cloud, self.gripper, W[ok],
+                                    cfg.pregrasp_distance, cfg.collision_margin)
+        counts["collision_free"] = int(ok.sum())
+        idx = np.flatnonzero(ok)
+        idx = idx[rank_grasps(T[idx], np.asarray(scores)[idx])]
+        if robot is None or not hasattr(robot, "solve"):          # the floating hand
+            return Plan(T[idx[0]], counts, float(W[idx[0]])) if len(idx) else Plan(None, counts)
+        for i in idx[:cfg.max_reach_checks]:
+            goal, _, err = robot.solve(T[i], allow_flip=True)       # the twin the arm fits
+            pre = translate(goal, local=(0, 0, -cfg.pregrasp_distance))
+            lift = translate(goal, world=(0, 0, cfg.lift_height))
+            if err <= self.reach_tolerance and all(
+                    robot.can_reach(p, self.reach_tolerance, allow_flip=False) for p in (pre, lift)):
+                return Plan(goal, counts, float(W[i]))
+        return Plan(None, counts)
+
+    # ---- execution
+    def _touching(self, robot, obj_id: int) -> bool:
+        return robot.in_contact_with(self.bodies[obj_id])
+
+    def _in_collision(self, robot) -> bool:
+        c = self.bullet.client
+        others = [self.tray_body] + list(self.bodies.values())
+        return any(c.getClosestPoints(robot.body, b, 0.0) for b in others)
+
+    def execute(self, robot, T_world_grasp: np.ndarray, target: int,
+                width: float = MAX_WIDTH) -> PickResult:
+        """Run the pick with ``robot`` (a :class:`~sim.robot.FloatingHand` or
+        :class:`~sim.robot.PandaArm`), fingers opened ``width`` apart; the target is removed
+        from the tray on success.  The caller moves the robot away afterwards."""
+        t_wall, t_sim = time.perf_counter(), self.bullet.time
+        cfg, b = self.cfg, self.bullet
+        T_grasp = np.asarray(T_world_grasp, float)
+        T_pre = translate(T_grasp, local=(0, 0, -cfg.pregrasp_distance))
+        z0 = {oid: b.positions([body])[0, 2] for oid, body in self.bodies.items()}
+
+        def done(outcome: str, lifted=()) -> PickResult:
+            return PickResult(outcome, list(lifted), b.time - t_sim, time.perf_counter() - t_wall)
+
+        speed = robot.speed * robot.dt
+        steps = lambda dist: int(2 * dist / speed) + 120        # noqa: E731
+        if isinstance(robot, FloatingHand):
+            robot.reset(T_pre, width)
+        else:
+            robot.open(width)
+            dist = float(np.linalg.norm(robot.tcp_pose()[:3, 3] - T_pre[:3, 3]))
+            robot.move_tcp(T_pre, max_steps=steps(dist) + 240, allow_flip=False)
+        if self._in_collision(robot):
+            return done("collision_on_approach")
+        robot.move_tcp(T_grasp, max_steps=steps(cfg.pregrasp_distance), tol=0.002)
+        if np.linalg.norm(robot.tcp_pose()[:3, 3] - T_grasp[:3, 3]) > cfg.approach_tolerance:
+            return done("collision_on_approach")
+        robot.close(cfg.close_force)
+        grasped = all(robot.fingers_in_contact_with(self.bodies[target]))
+        T_lift = translate(robot.tcp_pose(), world=(0, 0, cfg.lift_height))
+        robot.move_tcp(T_lift, max_steps=steps(cfg.lift_height))
+
+        def lifted() -> list[int]:
+            return [oid for oid, body in self.bodies.items()
+                    if b.positions([body])[0, 2] - z0[oid] >= cfg.lift_height / 2]
+
+        held = True
+        hold, check = int(round(cfg.hold_seconds / b.physics.time_step)), 30
+        for k in range(0, hold + 1, check):
+            up = lifted()
+            if target not in up or not self._touching(robot, target):
+                held = False
+                break
+            if k < hold:
+                b.step(min(check, hold - k))
+        up = lifted()
+        if any(oid != target for oid in up):
+            return done("wrong_object", up)
+        if held and target in up:
+            self.remove(target)
+            return done("success", up)
+        return done("slipped" if grasped else "missed", up)
