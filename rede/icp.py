@@ -9,20 +9,28 @@ Each iteration
    stays fixed and one index per object serves all iterations: a ``scipy.spatial.cKDTree``
    on CPU (queries bounded by the rejection distance), brute-force ``torch.cdist`` otherwise;
 2. rejects outliers: correspondences farther than a threshold that shrinks geometrically
-   from ``max_distance`` (first iteration) to ``min_distance`` (last), and then all but the
-   closest ``trim`` fraction of the remaining ones;
+   from ``max_distance`` (first iteration) to ``min_distance`` (last), and optionally all
+   but the closest ``trim`` fraction of the remaining ones;
 3. solves for the pose: point-to-point, the weighted Kabsch fit of the matched model points
    onto the scene points (:func:`rede.doe.kabsch`, absolute pose); point-to-plane when scene
-   ``normals`` are given, one Gauss-Newton step of ``sum ((R m + t - s) . n)^2`` linearised
-   about the inliers' centroid (a damped 6x6 solve per object, so planar scenes stay finite).
+   ``normals`` are given, one Gauss-Newton step of ``sum ((R m + t - s) . n)^2`` (plus a
+   small point-to-point term) linearised about the inliers' centroid, a damped 6x6 solve.
 
-Objects with fewer than 3 inliers keep their pose for that iteration.  The loop stops early
-once every object moved less than ``tolerance`` (metres, rotation counted at 0.1 m).
+Point-to-point ICP converges linearly, slowly where the scene lets the model slide (a box
+seen on two faces); a safeguarded extrapolation of aligned successive updates (Besl &
+McKay's acceleration, with an energy test that undoes bad jumps) makes 20 iterations enough
+from ~2 cm / 10 degrees.  Optional coarse-to-fine matching (early iterations on a growing
+random subset of the scene) saves queries.  Point-to-plane converges in ~5-10 iterations but
+needs normals (:func:`estimate_normals`, kNN PCA on the scene).
 
-Point-to-point accuracy is limited by the model's sampling density: with a spacing ``h``
-between model points the matches are off by up to ~``h / 2`` (biased where the scene samples
-a face unevenly); pass a dense model sample (a few thousand points) and keep
-``min_distance`` above ``h``.  :func:`estimate_normals` gives kNN-PCA scene normals.
+Objects with fewer than 3 inliers keep their pose for that iteration; objects whose update
+falls below ``tolerance`` are frozen, and the loop stops when all are.  The query count
+dominates the cost (~B * M * iterations cKDTree queries).
+
+Accuracy is limited by the model's sampling density: with a spacing ``h`` between model
+points the matches are off by up to ~``h / 2`` (biased where the scene samples a face
+unevenly); pass a dense model sample (1000-2000 points for a YCB-sized object) and keep
+``min_distance`` above ``h``.
 """
 from __future__ import annotations
 
@@ -151,13 +159,14 @@ def _energy(d: Tensor, threshold: float) -> Tensor:
 def icp(R: Tensor, t: Tensor, model_points: Tensor, scene_points: Tensor,
         iterations: int = 20, max_distance: float = 0.02, min_distance: float = 0.005,
         trim: float = 1.0, normals: Tensor | None = None, point_weight: float = 0.1,
-        accelerate: bool = True, tolerance: float = 1e-6,
-        backend: str = "auto") -> tuple[Tensor, Tensor, dict]:
+        accelerate: bool = True, coarse_points: int | None = None, fine_iterations: int = 4,
+        tolerance: float = 1e-4, backend: str = "auto") -> tuple[Tensor, Tensor, dict]:
     """Refine poses by iterative closest points (see the module docstring).
 
     R (B, 3, 3), t (B, 3) initial model -> camera poses; model_points (B, N, 3) model frame
-    (or shared (N, 3) / (1, N, 3)); scene_points (B, M, 3) camera frame, metres; normals (B, M, 3) unit
-    scene normals (:func:`estimate_normals`) for point-to-plane, or None (point-to-point).
+    (or shared (N, 3) / (1, N, 3)); scene_points (B, M, 3) camera frame, metres; normals
+    (B, M, 3) unit scene normals (:func:`estimate_normals`) for point-to-plane, or None
+    (point-to-point).
 
     - ``max_distance`` / ``min_distance``: rejection threshold at the first / last iteration
       (metres, geometric in between); ``trim`` in (0, 1]: fraction of the in-threshold
@@ -171,12 +180,24 @@ def icp(R: Tensor, t: Tensor, model_points: Tensor, scene_points: Tensor,
       ``mean min(d, threshold)^2`` than the plain update guaranteed, otherwise undone (the
       energy never increases at a fixed threshold, as in Zhang et al. 2021's safeguarded
       Anderson acceleration).  It saves most iterations where the scene lets the model slide;
-    - ``tolerance``: stop when no object moved more than this (metres, rotation counted at
-      :data:`TOLERANCE_RADIUS`); ``backend``: ``auto`` / ``kdtree`` / ``cdist``.
+    - ``coarse_points`` (point-to-point only): coarse to fine, the first iteration matches
+      only this many scene points (a fixed random subset), the number growing geometrically
+      to all of them over all but the last ``fine_iterations`` iterations (None: always
+      all, the default).  The nearest-neighbour queries dominate the cost: 128 of M = 500
+      points saves ~40 % of them, but a poorly converged coarse phase meets the shrunken
+      threshold late, so give it more iterations (30 where 20 do at full resolution).
+      Subsets are nested prefixes of one shuffle, so the acceleration's energy test stays
+      valid.  Point-to-plane converges in few iterations anyway, and few points make its
+      normal equations fragile (outliers' normals), so it always uses all;
+    - ``tolerance``: an object whose update moved it less than this (metres, rotation
+      counted at :data:`TOLERANCE_RADIUS`) is frozen, no more queries for it; the loop stops
+      when all are.  ``backend``: ``auto`` / ``kdtree`` / ``cdist``.
 
-    -> (R (B, 3, 3), t (B, 3), info) with info ``iterations`` (int, run), ``converged`` (B,)
-    bool (last update below tolerance), ``inlier_fraction`` (B,) of the scene points at the
-    last iteration, ``rmse`` (B,) metres of those inliers' match distances, ``threshold``
+    -> (R (B, 3, 3), t (B, 3), info) with info ``iterations`` (int, loop iterations run),
+    ``object_iterations`` (B,) int64 (iterations each object took part in), ``converged``
+    (B,) bool (its last update below tolerance), ``inlier_fraction`` (B,) of the scene points
+    matched at its last iteration (all of them unless ``fine_iterations`` is 0), ``rmse``
+    (B,) metres of those inliers' match distances (inf without inliers), ``threshold``
     (float, the last rejection distance), ``accelerated`` (int, extrapolations kept).
     Differentiable w.r.t. the scene points through the solve steps (correspondences are
     piecewise constant), but meant for inference.
@@ -188,6 +209,9 @@ def icp(R: Tensor, t: Tensor, model_points: Tensor, scene_points: Tensor,
                        f"and {max_distance}")
     if not 0 < trim <= 1:
         raise ICPError(f"icp: trim must be in (0, 1], got {trim}")
+    if (coarse_points is not None and coarse_points < 3) or fine_iterations < 0:
+        raise ICPError(f"icp: need coarse_points >= 3 (or None) and fine_iterations >= 0, got "
+                       f"{coarse_points} and {fine_iterations}")
     B = R.shape[0]
     if model_points.ndim == 2:
         model_points = model_points.unsqueeze(0)
@@ -217,37 +241,71 @@ def icp(R: Tensor, t: Tensor, model_points: Tensor, scene_points: Tensor,
         frac = i / (iterations - 1) if iterations > 1 else 1.0
         return max_distance * (min_distance / max_distance) ** min(frac, 1.0)
 
-    inl = torch.zeros(B, M, dtype=torch.bool, device=dev)
-    d = torch.full((B, M), math.inf, dtype=dtype, device=dev)
+    # coarse-to-fine: iteration i matches the first n_i points of a fixed shuffle of the scene,
+    # n_i growing geometrically from coarse_points to M over the first iterations - fine
+    # iterations; prefixes are nested, so energies of successive iterations stay comparable
+    grow_end = 0
+    if coarse_points is not None and coarse_points < M and normals is None:
+        grow_end = max(0, iterations - fine_iterations)
+        perm = torch.randperm(M, generator=torch.Generator().manual_seed(0)).to(dev)
+        scene = scene[:, perm]
+        normals = None if normals is None else normals[:, perm]
+
+    def n_points(i: int) -> int:
+        if i >= grow_end:
+            return M
+        return int(round(coarse_points * (M / coarse_points) ** (i / grow_end)))
+
     converged = torch.zeros(B, dtype=torch.bool, device=dev)
     jumped = torch.zeros(B, dtype=torch.bool, device=dev)       # R, t hold an extrapolation
     has_prev = torch.zeros(B, dtype=torch.bool, device=dev)     # dx_prev is a plain update
     bound = torch.full((B,), math.inf, dtype=dtype, device=dev)
+    n_bound = M
     dx_prev = torch.zeros(B, 6, dtype=dtype, device=dev)
     R_plain, t_plain = R, t
     threshold, done, kept = max_distance, 0, 0
+    inlier_fraction = torch.zeros(B, dtype=dtype, device=dev)
+    rmse = torch.full((B,), math.inf, dtype=dtype, device=dev)
+    object_iterations = torch.zeros(B, dtype=torch.long, device=dev)
     for it in range(iterations):
         threshold = schedule(it)
-        d, idx = index.query(inverse_transform_points(R, t, scene), threshold)
+        n_pts = n_points(it)
+        S = scene[:, :n_pts]
+        Nrm = None if normals is None else normals[:, :n_pts]
+        active = ~converged                                  # converged objects are frozen
+        object_iterations += active
+        if bool(active.all()):
+            d, idx = index.query(inverse_transform_points(R, t, S), threshold)
+        else:
+            rows = active.nonzero().squeeze(1)
+            d_a, idx_a = index.query(inverse_transform_points(R[rows], t[rows], S[rows]),
+                                     threshold, rows)
+            d = torch.full((B, n_pts), math.inf, dtype=dtype, device=dev).index_put((rows,), d_a)
+            idx = torch.zeros(B, n_pts, dtype=torch.long, device=dev).index_put((rows,), idx_a)
         if bool(jumped.any()):
-            undo = jumped & (_energy(d, threshold) > bound)
+            undo = jumped & (_energy(d[:, :n_bound], threshold) > bound)
             kept += int((jumped & ~undo).sum())
             if bool(undo.any()):
                 rows = undo.nonzero().squeeze(1)
                 R, t = torch.where(undo.view(B, 1, 1), R_plain, R), \
                     torch.where(undo.view(B, 1), t_plain, t)
-                d_u, idx_u = index.query(inverse_transform_points(R[rows], t[rows], scene[rows]),
+                d_u, idx_u = index.query(inverse_transform_points(R[rows], t[rows], S[rows]),
                                          threshold, rows)
                 d, idx = d.index_put((rows,), d_u), idx.index_put((rows,), idx_u)
                 has_prev = has_prev & ~undo
         inl = _trimmed(d, threshold, trim)
+        n_in = inl.sum(-1)
+        inlier_fraction = torch.where(active, n_in.to(dtype) / max(n_pts, 1), inlier_fraction)
+        sq = torch.where(inl, d, torch.zeros_like(d)).square().sum(-1)
+        rmse = torch.where(active & (n_in > 0), (sq / n_in.clamp_min(1)).sqrt(),
+                           torch.where(active, torch.full_like(rmse, math.inf), rmse))
         w = inl.to(dtype)
-        matched = model.gather(1, idx.unsqueeze(-1).expand(B, M, 3))
-        if normals is None:
-            R_new, t_new = kabsch(matched, scene, w)
+        matched = model.gather(1, idx.unsqueeze(-1).expand(B, n_pts, 3))
+        if Nrm is None:
+            R_new, t_new = kabsch(matched, S, w)
         else:
-            R_new, t_new = _point_to_plane(R, t, matched, scene, normals, w, point_weight)
-        ok = inl.sum(-1) >= 3
+            R_new, t_new = _point_to_plane(R, t, matched, S, Nrm, w, point_weight)
+        ok = n_in >= 3
         R_new = torch.where(ok.view(B, 1, 1), R_new, R)
         t_new = torch.where(ok.view(B, 1), t_new, t)
         # the update as a 6-vector in metres: model-frame rotation vector times the model's
@@ -256,15 +314,17 @@ def icp(R: Tensor, t: Tensor, model_points: Tensor, scene_points: Tensor,
         c_cur = (R @ centroid.unsqueeze(-1)).squeeze(-1) + t
         c_new = (R_new @ centroid.unsqueeze(-1)).squeeze(-1) + t_new
         dx = torch.cat([rot * radius.unsqueeze(-1), (c_new - c_cur).detach()], dim=-1)
-        converged = ok & (safe_norm(dx[:, 3:]) + TOLERANCE_RADIUS * safe_norm(rot) < tolerance)
-        R, t, done = R_new, t_new, it + 1
+        if n_pts == M:
+            converged = converged | (ok & (safe_norm(dx[:, 3:]) + TOLERANCE_RADIUS *
+                                           safe_norm(rot) < tolerance))
+        R, t, done = R_new, t_new, done + 1
         jumped = torch.zeros_like(jumped)
         if accelerate and it + 1 < iterations:
             R_plain, t_plain = R_new, t_new
             thr_next = schedule(it + 1)
-            res = torch.where(inl, safe_norm(transform_points(R_new, t_new, matched) - scene),
+            res = torch.where(inl, safe_norm(transform_points(R_new, t_new, matched) - S),
                               torch.full_like(d, thr_next)).detach()
-            bound = _energy(res, thr_next)
+            bound, n_bound = _energy(res, thr_next), n_pts
             n_dx, n_prev = safe_norm(dx), safe_norm(dx_prev)
             cos = (dx * dx_prev).sum(-1) / (n_dx * n_prev).clamp_min(1e-30)
             ratio = n_dx / n_prev.clamp_min(1e-30)
@@ -279,11 +339,8 @@ def icp(R: Tensor, t: Tensor, model_points: Tensor, scene_points: Tensor,
             has_prev, dx_prev = ok & ~jumped, dx
         if bool(converged.all()):
             break
-    n_in = inl.sum(-1)
-    rmse = torch.where(n_in > 0, (torch.where(inl, d, torch.zeros_like(d)).square().sum(-1)
-                                  / n_in.clamp_min(1)).sqrt(), torch.full_like(d[:, 0], math.inf))
-    info = {"iterations": done, "converged": converged,
-            "inlier_fraction": n_in.to(dtype) / max(M, 1), "rmse": rmse,
+    info = {"iterations": done, "object_iterations": object_iterations,
+            "converged": converged, "inlier_fraction": inlier_fraction, "rmse": rmse,
             "threshold": threshold, "accelerated": kept}
     return R, t, info
 

@@ -134,6 +134,30 @@ def test_batch_equals_single_runs(box_scene):
         assert torch.allclose(Rb[i], Ri[0], atol=1e-9) and torch.allclose(tb[i], ti[0], atol=1e-9)
 
 
+def test_converged_objects_are_frozen(box_scene):
+    scene, model, R_gt, t_gt = box_scene
+    exact = (scene[0] - t_gt) @ R_gt[0]                 # the scene itself as the model
+    R0, t0 = _starts(R_gt, t_gt, n=2, seed=7)
+    R0, t0 = torch.cat([R_gt, R0[1:]]), torch.cat([t_gt, t0[1:]])
+    R, t, info = icp(R0, t0, exact[None], scene.expand(2, -1, -1))
+    assert info["object_iterations"][0] == 1 and info["converged"][0]
+    assert torch.allclose(R[0], R0[0], atol=1e-6) and torch.allclose(t[0], t0[0], atol=1e-7)
+    assert info["object_iterations"][1] > 1 and info["iterations"] == int(
+        info["object_iterations"][1])
+    assert float(info["inlier_fraction"][0]) == 1.0 and float(info["rmse"][0]) < 1e-6
+
+
+def test_coarse_to_fine_converges(box_scene):
+    scene, model, R_gt, t_gt = box_scene
+    R0, t0 = _starts(R_gt, t_gt, seed=8)
+    n = R0.shape[0]
+    for coarse in (64, 128):
+        R, t, info = icp(R0, t0, model, scene.expand(n, -1, -1), iterations=30,
+                         coarse_points=coarse)
+        assert float(add(R, t, R_gt.expand(n, 3, 3), t_gt.expand(n, 3), model[0]).max()) < 0.002
+        assert torch.all(info["inlier_fraction"] > 0.95)   # of all points: the fine phase
+
+
 def test_kdtree_and_cdist_backends_agree(box_scene):
     scene, model, R_gt, t_gt = box_scene
     R0, t0 = _starts(R_gt, t_gt, n=2, seed=6)
@@ -170,6 +194,7 @@ def test_degenerate_inputs_stay_finite():
 
 @pytest.mark.parametrize("kwargs", [dict(iterations=-1), dict(max_distance=0.01, min_distance=0.02),
                                     dict(min_distance=0.0), dict(trim=0.0), dict(trim=1.5),
+                                    dict(coarse_points=2), dict(fine_iterations=-1),
                                     dict(backend="octree")])
 def test_bad_options_raise(kwargs):
     R, t = torch.eye(3)[None], torch.zeros(1, 3)

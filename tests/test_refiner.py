@@ -37,7 +37,8 @@ class Scenes:
     embedding that depends on the model-frame position (a colour texture stand-in)."""
 
     def __init__(self):
-        meshes = [trimesh.creation.box((0.06, 0.04, 0.09)), trimesh.creation.box((0.10, 0.03, 0.04)),
+        meshes = [trimesh.creation.box((0.06, 0.04, 0.09)),
+                  trimesh.creation.box((0.10, 0.03, 0.04)),
                   trimesh.creation.cylinder(0.025, 0.08, sections=32)]
         self.symmetric = torch.tensor([False, False, True])
         pools, normals = [], []
