@@ -248,7 +248,8 @@ class PoseRefiner(nn.Module):
 
         points (B, N, 3) scene points already moved into that frame (``R^T (p - t)``, metres),
         embedding (B, N, E), obj_index (B,) int64 in ``[0, n_objects)`` ->
-        (dR (B, 3, 3), dt (B, 3) metres); compose with :func:`compose_pose`.
+        (dR (B, 3, 3), dt (B, 3) metres) in the parameters' dtype; compose with
+        :func:`compose_pose`.
         """
         B, N = points.shape[:2]
         if points.shape != (B, N, 3) or embedding.shape != (B, N, self.cfg.emb_dim):
@@ -262,8 +263,8 @@ class PoseRefiner(nn.Module):
         if B and (int(obj.min()) < 0 or int(obj.max()) >= self.cfg.n_objects):
             raise RefinerError(f"PoseRefiner: obj_index outside [0, {self.cfg.n_objects}): "
                                f"{obj.tolist()}")
-        scale = self.cfg.point_scale
-        g = self.feat(points / scale, embedding.to(points.dtype))
+        scale, dtype = self.cfg.point_scale, self.feat.geo1.weight.dtype
+        g = self.feat(points.to(dtype) / scale, embedding.to(dtype))
         return quaternion_to_rotmat(self.rot_head(g, obj)), self.trans_head(g, obj) * scale
 
 
@@ -277,8 +278,8 @@ def refine_iterations(refiner: nn.Module, points: Tensor, embedding: Tensor, R: 
     """The pose after each of ``iterations`` refinement steps (see :func:`refine`).
 
     -> list of ``iterations`` pairs (R (B, 3, 3), t (B, 3)).  ``detach``: each step starts
-    from the previous pose detached (DenseFusion's training), so gradients reach the refiner
-    through the last step only; the embedding is always detached.
+    from the previous pose detached (DenseFusion's training), so a step's pose carries the
+    gradient of its own refiner pass only; the embedding is always detached.
     """
     if iterations < 0:
         raise RefinerError(f"refine: iterations must be >= 0, got {iterations}")

@@ -10,6 +10,7 @@ from torch import nn
 from rede.doe import kabsch
 from rede.geometry import transform_points
 from rede.metrics import add, adds, rotation_error_deg, translation_error
+from rede.network import NetworkConfig, REDENet
 from rede.refiner import (PoseRefiner, RefinerConfig, RefinerError, compose_pose,
                           exact_residual, perturb_poses, quaternion_to_rotmat, refine,
                           refine_iterations, refiner_distances, refiner_loss,
@@ -259,6 +260,19 @@ def test_forward_shapes_batch_independence_and_errors(scenes):
         refiner(x, emb[..., :4], obj)
 
 
+def test_float64_inputs_with_a_float32_refiner(scenes):
+    refiner = PoseRefiner(RefinerConfig(n_objects=3, emb_dim=E, **TINY)).eval()
+    batch, emb = scenes.sample(3, 20, torch.Generator().manual_seed(4))
+    with torch.no_grad():
+        R32, t32 = refine(refiner, batch["points"], emb, batch["R"], batch["t"],
+                          batch["obj_index"])
+        R64, t64 = refine(refiner, batch["points"].double(), emb.double(), batch["R"].double(),
+                          batch["t"].double(), batch["obj_index"])
+    assert R64.dtype == torch.float64 and t64.dtype == torch.float64
+    assert torch.allclose(R64.float(), R32, atol=1e-4) and torch.allclose(t64.float(), t32,
+                                                                          atol=1e-5)
+
+
 def test_degenerate_inputs_give_finite_values_and_gradients():
     refiner = PoseRefiner(RefinerConfig(n_objects=2, emb_dim=E, **TINY))
     cases = [torch.zeros(2, 30, 3), torch.full((2, 30, 3), 0.7), torch.zeros(2, 1, 3)]
@@ -313,6 +327,26 @@ def test_refiner_learns_to_lower_add(scenes, one_thread):
     after = mean_add(R1, t1)
     assert after < 0.8 * before, (before, after)
     assert after <= mean_add(R_one, t_one) + 5e-4      # the second iteration does not hurt
+
+
+def test_with_the_estimators_embedding(scenes):
+    """The REDE network's colour embedding feeds the refiner; the estimator gets no gradient."""
+    net = REDENet(NetworkConfig(n_objects=3, cnn_widths=(8, 16, 32, 64), point_dims=(16, 32),
+                                fusion_dim=32, global_dim=64, head_dims=(32,)))
+    refiner = PoseRefiner(RefinerConfig(n_objects=3, emb_dim=net.cfg.emb_dim, **TINY))
+    batch, _ = scenes.sample(2, 30, torch.Generator().manual_seed(6))
+    g = torch.Generator().manual_seed(0)
+    rgb = torch.randn(2, 3, 32, 32, generator=g)
+    choose = torch.randint(0, 32 * 32, (2, 30), generator=g)
+    out = net(rgb, batch["points"], choose, batch["obj_index"])
+    assert torch.allclose(out["embedding"], net.embed(rgb, choose))
+    R0, t0 = perturb_poses(batch["R"], batch["t"], 10.0, 0.02, g)
+    step = train_refiner_step(refiner, torch.optim.Adam(refiner.parameters()), batch, R0, t0,
+                              out["embedding"])
+    assert all(p.grad is None for p in net.parameters())
+    assert all(torch.isfinite(torch.as_tensor(step["losses"])))
+    R, t = refine(refiner, batch["points"], out["embedding"], R0, t0, batch["obj_index"])
+    assert torch.isfinite(R).all() and torch.isfinite(t).all()
 
 
 def test_train_step_needs_an_iteration(scenes):
