@@ -18,7 +18,7 @@ val_max_samples: 300
 temperature: 0.002       # DOE softmax temperature, metres
 n_residual_points: 128   # DOE candidate scoring on point subsets (speed)
 n_residual_model_points: 256
-pose_loss_start_epoch: 3 # offsets only before this epoch
+pose_loss_start_epoch: 6 # offsets only before this epoch
 device: auto
 max_steps_per_epoch: null
 log_every: 10
@@ -27,7 +27,7 @@ tensorboard: false
 loss:
   alpha: 0.01
   beta: 0.1
-  smooth_l1_beta: 1.0
+  smooth_l1_beta: 0.01   # metres: L1 beyond 1 cm (1.0 would be MSE on these scales)
   use_pose_loss: true
 
 network:
