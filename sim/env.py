@@ -48,6 +48,12 @@ rotation not orthonormal) is a failed step (``no_valid_grasp``, reason in
 
 ``render_mode="rgb_array"``: :meth:`render` draws the scene and the robot from a fixed oblique
 viewing camera.
+
+Processes.  The PyBullet client and the renderer's EGL context are made at the first
+``reset`` in the process that runs the env, so ``gym.make_vec(..., vectorization_mode=
+"async")`` gives each worker its own.  EGL does not survive ``fork``: a parent process that has
+already rendered (an env of its own was reset) must start async workers with
+``vector_kwargs={"context": "spawn"}`` (or "forkserver").
 """
 from __future__ import annotations
 
@@ -125,7 +131,7 @@ class PickClutterConfig:
         "choices": ("all", "graspable", "pickable")})
     min_pickable: float = field(default=0.9, metadata={
         "help": "the pickable filter's threshold, a fraction of resting-pose probability"})
-    surface_points: int = field(default=1000, metadata={
+    surface_points: int = field(default=3000, metadata={
         "help": "model surface points for the ADD-S in info"})
     scene: SceneConfig = field(default_factory=lambda: SceneConfig(drop_extent=(0.16, 0.16)))
     grasp: GraspConfig = field(default_factory=GraspConfig)
@@ -295,8 +301,7 @@ class PickClutterEnv(gym.Env):
             "camera_pose": spaces.Box(-10.0, 10.0, (4, 4), np.float32),
         })
         low, high = np.full((4, 4), -1.0, np.float32), np.full((4, 4), 1.0, np.float32)
-        low[:3, 3], high[:3, 3] = -5.0, 5.0
-        low[3], high[3] = (0, 0, 0, 1), (0, 0, 0, 1)
+        low[:3, 3], high[:3, 3] = -5.0, 5.0          # a valid pose has (0, 0, 0, 1) below
         self.action_space = spaces.Dict({
             "obj_id": spaces.Discrete(max_id + 1),
             "pose": spaces.Box(low, high, dtype=np.float32),
@@ -578,6 +583,11 @@ class PickClutterEnv(gym.Env):
         exclude = dilate(self._masks[seen].any(0), self.cfg.pick.mask_dilation_px) if seen.any() else None
         cloud = scene_cloud(self._depth, self.intrinsics.K, self.T_world_cam, exclude,
                             self.cfg.pick.cloud_voxel)
+        if kind == 0 and len(cloud) and self.cfg.pick.target_clearance > 0:
+            from scipy.spatial import cKDTree
+            model = self._surface(oid) @ T_world[:3, :3].T + T_world[:3, 3]
+            d, _ = cKDTree(model).query(cloud, distance_upper_bound=self.cfg.pick.target_clearance)
+            cloud = cloud[~np.isfinite(d)]
         robot = self.robot if self.cfg.robot == "arm" else None
         return self.task.plan(grasps, scores, cloud, robot, widths), adds
 

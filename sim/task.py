@@ -45,7 +45,7 @@ OUTCOMES = ("success",) + FAILURES
 @dataclass
 class PickConfig:
     """How a pick is planned and executed."""
-    max_approach_angle_deg: float = field(default=60.0, metadata={
+    max_approach_angle_deg: float = field(default=70.0, metadata={
         "help": "largest angle between a grasp's approach and straight down, degrees"})
     pregrasp_distance: float = field(default=0.1, metadata={
         "help": "the pre-grasp is this far back along the approach, m"})
@@ -60,12 +60,15 @@ class PickConfig:
         "help": "voxel size, m, the observed point cloud is thinned to for collision checks"})
     mask_dilation_px: int = field(default=2, metadata={
         "help": "the target's mask is grown by this many pixels before its points are removed"})
+    target_clearance: float = field(default=0.006, metadata={
+        "help": "observed points this close (m) to the target's surface at its believed pose "
+                "are the target's (its grasps are already clear of it)"})
     approach_tolerance: float = field(default=0.01, metadata={
         "help": "an approach ending farther than this (m) from the grasp was blocked"})
     open_margin: float = field(default=0.03, metadata={
         "help": "the fingers open to the grasp's width plus this, m (capped at the full "
                 "opening); a grasp without a known width opens fully"})
-    approach_variants: int = field(default=12, metadata={
+    approach_variants: int = field(default=24, metadata={
         "help": "each verified grasp also counts turned about its closing axis to this many "
                 "evenly spaced approaches (same contacts), those clear of the object (0: off)"})
     variant_score: float = field(default=0.9, metadata={
@@ -83,7 +86,8 @@ class PickConfig:
                      "approach_tolerance", "settle_seconds"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("hold_seconds", "collision_margin", "floor_clearance", "mask_dilation_px"):
+        for name in ("hold_seconds", "collision_margin", "floor_clearance", "mask_dilation_px",
+                     "target_clearance"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if int(self.approach_variants) != self.approach_variants or self.approach_variants < 0:
@@ -346,7 +350,8 @@ class PickTask:
         self.bodies = {it.spec.obj_id: it.body_id for it in self.state.objects}
         self.initial_ids = list(self.bodies)
         self.tray_body = next(it.body_id for it in self.state.items if it.kind == "support")
-        self.tray_points = body_box_points(self.bullet.client, self.tray_body)
+        walls = body_box_points(self.bullet.client, self.tray_body)
+        self.tray_points = walls[walls[:, 2] > self.support.surface_z + 1e-3]   # floor: hand_below
         return self.state
 
     @property

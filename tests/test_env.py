@@ -1,0 +1,149 @@
+"""rede/PickClutter-v0: spaces and check_env, observations against the truth, oracle picks,
+wrong poses, bad actions, async vector envs."""
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import sim  # noqa: F401  (registers the env)
+from sim.env import InvalidActionError, PickClutterEnv, check_pose
+from sim.grasp_runner import run_episode
+from sim.objects import sample_surface_points
+from sim.pose_sources import OraclePoseSource
+from sim.task import FAILURES
+
+NAMES = ("005_tomato_soup_can", "061_foam_brick", "011_banana")
+
+
+def env_kwargs(ycb_dir, **over) -> dict:
+    kw = dict(objects=str(ycb_dir), object_names=NAMES, objects_per_episode=(3, 3),
+              width=200, height=150, min_visible_pixels=20, object_filter="graspable",
+              grasp=dict(n_candidates=300, max_simulated=8, trials=2))
+    kw.update(over)
+    return kw
+
+
+@pytest.fixture(scope="module")
+def env(ycb_dir, cache_dir):
+    e = PickClutterEnv(**env_kwargs(ycb_dir))
+    yield e
+    e.close()
+
+
+def test_registered_env_passes_check_env(ycb_dir, cache_dir):
+    env = gym.make("rede/PickClutter-v0", render_mode="rgb_array", **env_kwargs(ycb_dir))
+    try:
+        check_env(env.unwrapped)
+        frame = env.unwrapped.render()
+        assert frame.shape == (150, 200, 3) and frame.dtype == np.uint8 and frame.std() > 5
+    finally:
+        env.close()
+
+
+def test_observation_matches_the_truth(env):
+    obs, info = env.reset(seed=3)
+    assert obs in env.observation_space
+    ids = [int(i) for i in obs["ids"] if i]
+    assert ids and set(ids) <= set(info["true_poses"])
+    K, T_wc = obs["K"].astype(float), obs["camera_pose"].astype(float)
+    assert np.allclose(T_wc[:3, :3].T @ T_wc[:3, :3], np.eye(3), atol=1e-5)
+    assert T_wc[2, 2] < -0.8                     # looking down at the tray
+    for k, oid in enumerate(obs["ids"]):
+        if not oid:
+            assert not obs["masks"][k].any()
+            continue
+        mask = obs["masks"][k].astype(bool)
+        T = info["true_poses"][int(oid)]
+        pts = sample_surface_points(env.specs[int(oid)], 20000) @ T[:3, :3].T + T[:3, 3]
+        uv = np.round(pts[:, :2] / pts[:, 2:] * (K[0, 0], K[1, 1]) + K[:2, 2]).astype(int)
+        inside = (uv >= 0).all(1) & (uv[:, 0] < 200) & (uv[:, 1] < 150)
+        uv = uv[inside]
+        # visible mask pixels are covered by the projected model, and depth agrees there
+        cover = np.zeros_like(mask)
+        cover[uv[:, 1], uv[:, 0]] = True
+        assert (mask & cover).sum() >= 0.8 * mask.sum()
+        nearest = np.full(mask.shape, np.inf)
+        np.minimum.at(nearest, (uv[:, 1], uv[:, 0]), pts[inside, 2])
+        both = mask & np.isfinite(nearest)
+        assert np.median(np.abs(obs["depth"][both] - nearest[both])) < 0.01
+
+
+def test_oracle_picks_succeed_with_the_floating_hand(env):
+    picks = []
+    for seed in (0, 1, 2):
+        ep, ps = run_episode(env, OraclePoseSource(), seed)
+        picks += ps
+        assert ep["cleared"] >= 2 / 3
+    rate = np.mean([p["success"] for p in picks])
+    assert rate >= 0.9, [(p["object"], p["outcome"]) for p in picks]
+    assert all(p["adds"] < 1e-6 for p in picks)
+
+
+def test_a_pose_five_centimetres_off_fails(env):
+    obs, info = env.reset(seed=0)
+    oid = int(obs["ids"][0])
+    T = info["true_poses"][oid].copy()
+    T[:3, 3] += 0.05 * np.array([1.0, 1.0, 0.0]) / np.sqrt(2)      # 5 cm sideways in the image
+    obs, reward, term, trunc, info = env.step({"obj_id": oid, "pose": T})
+    assert reward == 0.0 and not info["success"] and info["failure"] in FAILURES
+    assert 0.01 < info["adds"] <= 0.05 + 1e-6          # ADD-S: at most the shift
+    assert oid in info["true_poses"]                               # still in the tray
+
+
+def test_bad_actions_fail_cleanly(env):
+    obs, info = env.reset(seed=1)
+    oid = int(obs["ids"][0])
+    T = info["true_poses"][oid]
+    absent = next(i for i in range(1, 100) if i not in env.specs)
+    nan = T.copy()
+    nan[0, 3] = np.nan
+    skew = T.copy()
+    skew[:3, :3] *= 1.3
+    for action, why in (({"obj_id": absent, "pose": T}, "not an object"),
+                        ({"obj_id": oid, "pose": nan}, "non-finite"),
+                        ({"obj_id": oid, "pose": skew}, "orthonormal")):
+        obs2, reward, term, trunc, info2 = env.step(action)
+        assert reward == 0.0 and info2["failure"] == "no_valid_grasp"
+        assert why in info2["invalid_action"]
+        assert np.array_equal(obs2["ids"], obs["ids"])            # nothing moved
+    with pytest.raises(InvalidActionError, match="4 x 4"):
+        env.step({"obj_id": oid, "pose": np.eye(3)})
+    with pytest.raises(InvalidActionError, match="obj_id"):
+        env.step({"pose": T})
+    # the simulation is intact: a proper oracle pick still works
+    env.reset(seed=1)
+    assert run_episode(env, OraclePoseSource(), 1)[0]["picked"] >= 2
+
+
+def test_check_pose():
+    assert check_pose(np.eye(4)) is None
+    assert "last row" in check_pose(np.ones((4, 4)))
+    assert "orthonormal" in check_pose(np.diag([1.0, 1.0, -1.0, 1.0]))
+
+
+def test_episode_ends_after_two_failures_in_a_row(env):
+    obs, info = env.reset(seed=2)
+    far = np.eye(4)
+    far[:3, 3] = (0, 0, 3.0)
+    for k in range(2):
+        obs, r, term, trunc, info = env.step({"obj_id": int(obs["ids"][0]), "pose": far})
+        assert r == 0.0 and not term
+    assert trunc and env.failures_in_row == 2
+
+
+def test_async_vector_env_one_client_per_worker(ycb_dir, cache_dir):
+    venv = gym.make_vec("rede/PickClutter-v0", num_envs=2, vectorization_mode="async",
+                        vector_kwargs={"context": "spawn"}, **env_kwargs(ycb_dir))
+    try:
+        obs, info = venv.reset(seed=[5, 6])
+        assert obs["rgb"].shape == (2, 150, 200, 3)
+        assert not np.array_equal(obs["depth"][0], obs["depth"][1])
+        oid = obs["ids"][:, 0]
+        poses = np.stack([info["true_poses"][int(i)][k] for k, i in enumerate(oid)])
+        obs, reward, term, trunc, info = venv.step(
+            {"obj_id": oid, "pose": poses.astype(np.float32), "score": np.ones(2, np.float32),
+             "kind": np.zeros(2, np.int64)})
+        assert reward.shape == (2,) and set(info["outcome"]) <= {"success", *FAILURES}
+        assert reward.sum() >= 1
+    finally:
+        venv.close()
