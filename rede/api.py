@@ -1,7 +1,7 @@
 """REDE inference: 6D poses from an RGB-D frame and object masks.
 
 Two levels, one code path (training validation, ``rede eval``, the demos and the grasping
-environment all go through :func:`predict_pose`):
+environment all go through :func:`predict_pose`, then :meth:`PoseEstimator.refine_pose`):
 
 - :meth:`PoseEstimator.estimate` - one frame: ``rgb (H, W, 3) uint8``, ``depth (H, W)``
   metres (0 or NaN = missing), ``K (3, 3)``, ``masks {obj_id: (H, W) bool}`` ->
@@ -12,6 +12,16 @@ environment all go through :func:`predict_pose`):
   frame: ``x_cam = R x_model + t``.
 - :meth:`PoseEstimator.estimate_batch` - a batch of preprocessed crops (``rgb``, ``points``,
   ``choose``, ``obj_id``, as :class:`rede.data.PoseDataset` yields) -> :class:`PoseEstimate`.
+
+**Stages.** :meth:`PoseEstimator.infer` runs the network and the pose solver
+(:func:`predict_pose`), then :meth:`PoseEstimator.refine_pose`: the iterative refiner
+(:mod:`rede.refiner`, when the estimator has one and ``settings.refine``; it reads the
+network's colour embedding) and then ICP (:func:`rede.icp.icp`, point-to-point, when
+``settings.icp``) of the object table's model points onto the object's sampled scene points.
+:meth:`~PoseEstimator.estimate_batch` and :meth:`~PoseEstimator.estimate` return the final
+pose; ``rede train-refiner`` reads the solver's pose and the embedding from the same
+:meth:`~PoseEstimator.infer`.  A checkpoint written by ``rede train-refiner`` (``refined.pt``)
+holds the refiner, and :meth:`PoseEstimator.from_checkpoint` refines by default with it.
 
 **Score.** ``score = exp(-max(0, r - r0) / SCORE_SCALE)`` in (0, 1], where ``r`` is the mean
 distance (metres) from the object's sampled scene points to the nearest model point under the
@@ -38,7 +48,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from rede.checkpoint import CheckpointError, load_checkpoint, object_table_from_dict
+from rede.checkpoint import CheckpointError, load_checkpoint, object_table_from_dict, \
+    refiner_from_state
 from rede.data import DataConfig, crop_and_sample
 from rede.doe import DEFAULT_TEMPERATURE, METHODS, PoseEstimate, candidate_residuals, \
     estimate_pose
@@ -74,12 +85,34 @@ class EstimatorSettings:
         "help": "RANSAC keypoint inlier threshold, metres"})
     seed: int = field(default=0, metadata={
         "help": "seed of the point sampling and subsets (results are deterministic)"})
+    refine: Optional[bool] = field(default=None, metadata={
+        "help": "apply the iterative refiner (None: when the estimator has one)"})
+    refine_iterations: Optional[int] = field(default=None, metadata={
+        "help": "refiner iterations (None: the refiner's configured number)"})
+    icp: bool = field(default=False, metadata={
+        "help": "finish with point-to-point ICP of the model onto the object's scene points"})
+    icp_iterations: int = field(default=20, metadata={"help": "ICP iterations"})
+    icp_max_distance: float = field(default=0.02, metadata={
+        "help": "ICP correspondence rejection distance at the first iteration, metres"})
+    icp_min_distance: float = field(default=0.005, metadata={
+        "help": "ICP rejection distance at the last iteration, metres"})
+    icp_trim: float = field(default=1.0, metadata={
+        "help": "ICP: keep this closest fraction of the in-threshold matches (1: all)"})
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise ConfigError(f"estimator method must be one of {METHODS}, got {self.method!r}")
         if not self.temperature > 0:
             raise ConfigError(f"estimator temperature must be > 0 metres, got {self.temperature}")
+        if self.refine_iterations is not None and self.refine_iterations < 0:
+            raise ConfigError(f"refine_iterations must be >= 0, got {self.refine_iterations}")
+        if self.icp_iterations < 0:
+            raise ConfigError(f"icp_iterations must be >= 0, got {self.icp_iterations}")
+        if not 0 < self.icp_min_distance <= self.icp_max_distance:
+            raise ConfigError(f"need 0 < icp_min_distance <= icp_max_distance, got "
+                              f"{self.icp_min_distance} and {self.icp_max_distance}")
+        if not 0 < self.icp_trim <= 1:
+            raise ConfigError(f"icp_trim must be in (0, 1], got {self.icp_trim}")
 
 
 # --------------------------------------------------------------------------- the one code path
@@ -130,24 +163,55 @@ def sampling_residual(model_points: np.ndarray) -> float:
 
 
 # --------------------------------------------------------------------------- the estimator
+@dataclass
+class Inference:
+    """Every stage of one batched inference (:meth:`PoseEstimator.infer`).
+
+    ``outputs``: the network's outputs (``offsets``, ``conf``, ``embedding``, ``center``);
+    ``solver``: the pose solver's :class:`PoseEstimate`; ``refined``: ``(R, t)`` after the
+    refiner (None when it did not run); ``final``: the returned estimate, the solver's with
+    ``R``, ``t`` replaced by those after the refiner and ICP; ``icp_info``: :func:`rede.icp.icp`'s
+    info dict (None when ICP did not run).
+    """
+    outputs: dict
+    solver: PoseEstimate
+    final: PoseEstimate
+    refined: tuple[Tensor, Tensor] | None = None
+    icp_info: dict | None = None
+
+
 class PoseEstimator:
     """A trained REDE network with its object table, preprocessing and solver settings.
 
     ``model`` a :class:`REDENet` whose heads follow ``objects`` (head ``i`` = the i-th
     smallest obj_id); ``data_cfg`` the preprocessing it was trained with (crop size, number
-    of points...); ``min_valid_points`` overrides ``data_cfg.min_valid_points`` (at least 3).
+    of points...); ``min_valid_points`` overrides ``data_cfg.min_valid_points`` (at least 3);
+    ``refiner`` an optional :class:`rede.refiner.PoseRefiner` with the same object heads and
+    the network's embedding width (applied when ``settings.refine`` is True or None).
     """
 
     def __init__(self, model: REDENet, objects: ObjectTable, data_cfg: DataConfig | None = None,
                  settings: EstimatorSettings | None = None, device: str | torch.device = "cpu",
-                 min_valid_points: int | None = None):
+                 min_valid_points: int | None = None, refiner: torch.nn.Module | None = None):
         if model.cfg.n_objects != len(objects):
             raise CheckpointError(f"network has {model.cfg.n_objects} object heads but the "
                                   f"object table holds {len(objects)} objects")
+        if refiner is not None and (refiner.cfg.n_objects != len(objects)
+                                    or refiner.cfg.emb_dim != model.cfg.emb_dim):
+            raise CheckpointError(f"refiner has {refiner.cfg.n_objects} object heads and "
+                                  f"embedding width {refiner.cfg.emb_dim}, the network "
+                                  f"{len(objects)} and {model.cfg.emb_dim}")
         self.device = torch.device(device)
         self.model = model.to(self.device)
+        self.refiner = None if refiner is None else refiner.to(self.device)
         self.objects = objects
-        self.settings = settings or EstimatorSettings()
+        settings = settings or EstimatorSettings()
+        if settings.refine is None:
+            settings = dataclasses.replace(settings, refine=refiner is not None)
+        elif settings.refine and refiner is None:
+            raise ConfigError("refinement asked for, but the estimator has no refiner (train "
+                              "one with `rede train-refiner`, or pass --no-refine)")
+        self.settings = settings
         cfg = data_cfg or DataConfig()
         if min_valid_points is not None:
             cfg = dataclasses.replace(cfg, min_valid_points=int(min_valid_points))
@@ -165,10 +229,17 @@ class PoseEstimator:
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu",
                         method: str = "doe", min_valid_points: int | None = None,
+                        refine: bool | None = None, refine_iterations: int | None = None,
+                        icp: bool = False, icp_iterations: int | None = None,
                         **settings) -> "PoseEstimator":
         """Load ``path`` (:func:`rede.checkpoint.load_checkpoint`); ``settings`` are
-        :class:`EstimatorSettings` fields (temperature, doe_keypoints, n_residual_points...)."""
+        :class:`EstimatorSettings` fields (temperature, doe_keypoints, n_residual_points...).
+
+        ``refine``: apply the checkpoint's refiner (None: when it has one; True without one
+        is a :class:`ConfigError`); ``refine_iterations`` (None: the refiner's configured
+        number); ``icp`` / ``icp_iterations`` (None: the default 20): finish with ICP."""
         state = load_checkpoint(path)
+        refiner = refiner_from_state(state, path)
         try:
             net_cfg = from_dict(NetworkConfig, state["network"], f"{path}: network")
             data = (state["config"] or {}).get("data", {}) or {}
@@ -179,8 +250,12 @@ class PoseEstimator:
         except (ConfigError, KeyError, TypeError, RuntimeError, ValueError) as e:
             raise CheckpointError(f"checkpoint {path} does not match this code: "
                                   f"{str(e).splitlines()[0]}") from None
-        est_settings = EstimatorSettings(method=method, **settings)
-        return cls(model, objects, data_cfg, est_settings, device, min_valid_points)
+        if icp_iterations is not None:
+            settings["icp_iterations"] = icp_iterations
+        est_settings = EstimatorSettings(method=method, refine=refine,
+                                         refine_iterations=refine_iterations, icp=icp,
+                                         **settings)
+        return cls(model, objects, data_cfg, est_settings, device, min_valid_points, refiner)
 
     @property
     def obj_ids(self) -> list[int]:
@@ -198,12 +273,24 @@ class PoseEstimator:
 
     def estimate_batch(self, batch: dict, generator: torch.Generator | None = None
                        ) -> PoseEstimate:
-        """Poses of a batch of crops (no gradients).
+        """Poses of a batch of crops (no gradients): :meth:`infer`'s final estimate.
 
         batch: ``rgb (B, 3, S, S)``, ``points (B, N, 3)``, ``choose (B, N)``, ``obj_id (B,)``
         (other keys ignored; keypoints and model points come from the checkpoint's table)
-        -> :class:`PoseEstimate` on this estimator's device.  ``generator``: the random
-        subsets of the DOE residuals (default: a new one seeded with ``settings.seed``).
+        -> :class:`PoseEstimate` on this estimator's device, after the refiner and ICP when
+        they are on.  ``generator``: the random subsets of the DOE residuals (default: a new
+        one seeded with ``settings.seed``).
+        """
+        return self.infer(batch, generator).final
+
+    def infer(self, batch: dict, generator: torch.Generator | None = None, *,
+              refine: bool | None = None, icp: bool | None = None) -> Inference:
+        """The one inference path: network, pose solver (:func:`predict_pose`), then
+        :meth:`refine_pose`; no gradients, the modules in eval mode meanwhile.
+
+        batch as :meth:`estimate_batch`; ``refine`` / ``icp`` override ``settings.refine`` /
+        ``settings.icp`` for this call (``rede train-refiner`` reads the solver's poses with
+        both off) -> :class:`Inference`.
         """
         idx = self.head_index(torch.as_tensor(batch["obj_id"]))
         if generator is None:
@@ -212,13 +299,86 @@ class PoseEstimator:
         self.model.eval()
         try:
             with torch.no_grad():
-                _, est = predict_pose(self.model, batch["rgb"].to(self.device),
-                                      batch["points"].to(self.device),
-                                      batch["choose"].to(self.device), idx,
-                                      self._kps[idx], self._mp[idx], self.settings, generator)
+                points = batch["points"].to(self.device)
+                out, est = predict_pose(self.model, batch["rgb"].to(self.device), points,
+                                        batch["choose"].to(self.device), idx,
+                                        self._kps[idx], self._mp[idx], self.settings, generator)
+                R, t, refined, info = self._refine(idx, points, est.R, est.t,
+                                                   out["embedding"], refine, icp)
         finally:
             self.model.train(was_training)
-        return est
+        final = est if (R is est.R and t is est.t) else dataclasses.replace(est, R=R, t=t)
+        return Inference(out, est, final, refined, info)
+
+    def refine_pose(self, batch: dict, R: Tensor, t: Tensor, embedding: Tensor | None = None,
+                    *, refine: bool | None = None, icp: bool | None = None
+                    ) -> tuple[Tensor, Tensor, dict]:
+        """The stages after the pose solver, from any initial pose (no gradients).
+
+        batch: ``points (B, N, 3)``, ``obj_id (B,)`` (and ``rgb``, ``choose`` when the
+        refiner runs without ``embedding``); R (B, 3, 3), t (B, 3) model -> camera;
+        embedding (B, N, E) the network's colour embedding of these points (computed from
+        the batch when None and needed) -> (R, t, info) on this estimator's device, info
+        ``{"refined": (R, t) after the refiner or None, "icp": icp info or None}``.  The
+        refiner (``refine``, default ``settings.refine``) runs
+        ``settings.refine_iterations`` (default: its configured number) iterations, then ICP
+        (``icp``, default ``settings.icp``).  Non-finite poses are passed through unchanged.
+        """
+        idx = self.head_index(torch.as_tensor(batch["obj_id"]))
+        with torch.no_grad():
+            points = batch["points"].to(self.device)
+            if embedding is None and self._refining(refine):
+                was_training = self.model.training
+                self.model.eval()
+                try:
+                    embedding = self.model.embed(batch["rgb"].to(self.device),
+                                                 batch["choose"].to(self.device))
+                finally:
+                    self.model.train(was_training)
+            R, t, refined, info = self._refine(idx, points, R.to(self.device),
+                                               t.to(self.device), embedding, refine, icp)
+        return R, t, {"refined": refined, "icp": info}
+
+    def _refining(self, refine: bool | None) -> bool:
+        refine = self.settings.refine if refine is None else refine
+        if refine and self.refiner is None:
+            raise ConfigError("refinement asked for, but the estimator has no refiner")
+        return bool(refine)
+
+    def _refine(self, idx: Tensor, points: Tensor, R: Tensor, t: Tensor,
+                embedding: Tensor | None, refine: bool | None, icp: bool | None):
+        """Refiner then ICP on head indices ``idx`` -> (R, t, (R, t) after the refiner or
+        None, ICP info or None); call under no_grad."""
+        from rede.refiner import refine as run_refiner
+
+        s = self.settings
+        refined, info = None, None
+        finite = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(t).all(1)
+        if self._refining(refine):
+            n = self.refiner.cfg.iterations if s.refine_iterations is None \
+                else s.refine_iterations
+            was_training = self.refiner.training
+            self.refiner.eval()
+            try:
+                Rr, tr = run_refiner(self.refiner, points, embedding, R, t, idx, n)
+            finally:
+                self.refiner.train(was_training)
+            R = torch.where(finite.view(-1, 1, 1), Rr.to(R.dtype), R)
+            t = torch.where(finite.view(-1, 1), tr.to(t.dtype), t)
+            refined = (R, t)
+            finite = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(t).all(1)
+        if (s.icp if icp is None else icp) and bool(finite.any()):
+            from rede.icp import icp as run_icp
+
+            rows = finite.nonzero().squeeze(1)
+            Ri, ti, info = run_icp(R[rows].double(), t[rows].double(), self._mp[idx[rows]],
+                                   points[rows], iterations=s.icp_iterations,
+                                   max_distance=s.icp_max_distance,
+                                   min_distance=s.icp_min_distance, trim=s.icp_trim)
+            R, t = R.clone(), t.clone()
+            R[rows], t[rows] = Ri.to(R.dtype), ti.to(t.dtype)
+            info = {**info, "rows": rows}
+        return R, t, refined, info
 
     def model_points(self, obj_id: Tensor) -> Tensor:
         """(B,) obj_ids -> (B, M, 3) model points (model frame, metres) on the device."""

@@ -10,7 +10,12 @@ A checkpoint holds everything inference needs and everything training needs to r
 - ``objects``: the object table, per obj_id ``model_points (M, 3)``, ``keypoints (K, 3)``,
   ``sym_discrete (S, 4, 4)`` float32 tensors in metres (model frame), ``diameter`` float
   (metres), ``symmetric`` bool and ``sym_continuous`` ``[[axis (3), offset (3) m], ...]``;
-- ``extra``: any further plain values.
+- ``extra``: any further plain values;
+- ``refiner`` (optional, None when absent): an iterative pose refiner trained on top of the
+  network (``rede train-refiner``), ``{"model": its state_dict, "config": its resolved
+  :class:`rede.refiner.RefinerConfig` as a plain dict}``; rebuild it with
+  :func:`refiner_from_state`.  A checkpoint with a refiner is still a plain estimator
+  checkpoint for code that ignores the key.
 
 No pickled class is stored, so :func:`load_checkpoint` reads it with
 ``torch.load(weights_only=True)``: loading a file cannot run code.  Files are written to a
@@ -77,13 +82,16 @@ def object_table_from_dict(data: Mapping) -> ObjectTable:
 def save_checkpoint(path: str | Path, model: torch.nn.Module,
                     optimizer: torch.optim.Optimizer | None, epoch: int, config: dict,
                     objects: Mapping[int, ObjectInfo], extra: dict | None = None, *,
-                    step: int = 0, history: list[dict] | None = None) -> Path:
+                    step: int = 0, history: list[dict] | None = None,
+                    refiner: torch.nn.Module | None = None) -> Path:
     """Write a checkpoint atomically (temporary sibling, then rename); returns ``path``.
 
     ``model`` must carry its resolved ``NetworkConfig`` as ``model.cfg`` (as ``REDENet``
-    does); ``config`` and ``extra`` must be plain (dicts, lists, str, numbers, bools, None,
+    does), ``refiner`` (optional) its resolved ``RefinerConfig`` (as ``PoseRefiner`` does);
+    ``config`` and ``extra`` must be plain (dicts, lists, str, numbers, bools, None,
     tensors) - anything else makes the file unreadable with ``weights_only=True``, so it is
-    rejected here.
+    rejected here.  ``optimizer`` is whichever optimiser trained the run (the refiner's for
+    a ``rede train-refiner`` run, whose network is frozen).
     """
     import dataclasses
 
@@ -97,6 +105,9 @@ def save_checkpoint(path: str | Path, model: torch.nn.Module,
         "history": _plain(list(history or [])),
         "objects": object_table_to_dict(objects),
         "extra": _plain(dict(extra or {})),
+        "refiner": None if refiner is None else {
+            "model": {k: v.detach().cpu() for k, v in refiner.state_dict().items()},
+            "config": _plain(dataclasses.asdict(refiner.cfg))},
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
@@ -137,7 +148,37 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
                               f"this code reads up to {VERSION}")
     if not isinstance(state["objects"], dict) or not state["objects"]:
         raise CheckpointError(f"checkpoint {path} holds no object table")
+    ref = state.get("refiner")
+    if ref is not None and not (isinstance(ref, dict) and isinstance(ref.get("model"), dict)
+                                and isinstance(ref.get("config"), dict)):
+        raise CheckpointError(f"checkpoint {path} has a malformed refiner entry (want "
+                              f"{{'model': state_dict, 'config': dict}})")
     return state
+
+
+def has_refiner(state: Mapping) -> bool:
+    """Whether a loaded checkpoint holds a refiner (see the module docstring)."""
+    return state.get("refiner") is not None
+
+
+def refiner_from_state(state: Mapping, path: str | Path = "checkpoint"):
+    """The :class:`rede.refiner.PoseRefiner` of a loaded checkpoint (eval mode), or None
+    when it has none; :class:`CheckpointError` (naming ``path``) when it does not match
+    this code."""
+    from sim.config import ConfigError, from_dict
+    from rede.refiner import PoseRefiner, RefinerConfig, RefinerError
+
+    ref = state.get("refiner")
+    if ref is None:
+        return None
+    try:
+        refiner = PoseRefiner(from_dict(RefinerConfig, dict(ref["config"]),
+                                        f"{path}: refiner.config"))
+        refiner.load_state_dict(ref["model"])
+    except (ConfigError, RefinerError, KeyError, TypeError, RuntimeError, ValueError) as e:
+        raise CheckpointError(f"the refiner of checkpoint {path} does not match this code: "
+                              f"{_first_line(e)}") from None
+    return refiner.eval()
 
 
 # --------------------------------------------------------------------------- helpers

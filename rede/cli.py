@@ -19,6 +19,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "datagen": ("datagen.cli", "generate a synthetic BOP data set of cluttered RGB-D scenes"),
     "inspect": ("datagen.inspect", "write a contact-sheet PNG per scene of a BOP split"),
     "train": ("rede.train", "train the REDE estimator on a BOP split"),
+    "train-refiner": ("rede.train_refiner", "train the iterative pose refiner on a trained, "
+                                            "frozen estimator (writes refined.pt)"),
     "eval": ("rede.evaluate", "evaluate a checkpoint on a BOP split or YCB-Video (tables and plots)"),
     "grasp": ("sim.grasp_runner", "clutter-removal episodes: pick success with a pose source"),
 }

@@ -18,6 +18,12 @@ ADD(-S) AUC (0-10 cm), ADD-S < 2 cm, ADD(-S) < 0.1 diameter, count (:mod:`rede.m
 
 Ablations: ``--estimator doe|svd|ransac`` (the pose solver), ``--no-doe-keypoints`` (plain
 mean of the keypoint votes instead of the confidence-weighted one), ``--temperature``.
+Refinement: a checkpoint with a refiner (``rede train-refiner``'s ``refined.pt``) is refined
+by default, ``--no-refine`` turns it off (``--refine-iterations N``); ``--icp`` finishes with
+ICP on the object's depth points (``--icp-iterations N``).  ``--ablation`` prints the paper's
+ablation table, every variant for ground-truth and noisy masks (:mod:`rede.ablation`):
+
+    rede eval --ablation --data DIR --split test --ckpt RUN2/refined.pt --json ablation.json
 
 Data (``--format``):
 
@@ -279,13 +285,18 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
              estimator: str = "doe", mask: str = "gt", *, data_format: str = "bop",
              targets: str | Path | None = None, frames=None, models: str | Path | None = None,
              doe_keypoints: bool = True, temperature: float | None = None,
+             refine: bool | None = None, refine_iterations: int | None = None,
+             icp: bool = False, icp_iterations: int | None = None,
              max_samples: int | None = None, batch_size: int = 16, num_workers: int = 0,
              device: str = "cpu", seed: int = 0, json_path: str | Path | None = None,
              plots_dir: str | Path | None = None, progress: bool = False) -> dict:
     """Evaluate checkpoint ``ckpt`` on ``split`` of the BOP data set ``data_root`` (default
     split ``test``; ``targets``: only the instances of a ``test_targets_bop19.json``), or with
     ``data_format="ycbv"`` on the YCB-Video frames ``frames`` (default ``split``, else
-    ``keyframe``) with the models of ``models`` (see the module docstring).
+    ``keyframe``) with the models of ``models`` (see the module docstring).  ``refine``,
+    ``refine_iterations``, ``icp``, ``icp_iterations``: as
+    :meth:`rede.api.PoseEstimator.from_checkpoint` (default: refine when the checkpoint has
+    a refiner, no ICP).
 
     Returns the report: {"settings", "objects" [row], "mean" row, "all" row, "failed",
     "occlusion" {criterion: curve}, "samples" {key: list}, "table" (text)}; writes it as JSON
@@ -302,7 +313,9 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
     settings = {"doe_keypoints": bool(doe_keypoints), "seed": int(seed)}
     if temperature is not None:
         settings["temperature"] = float(temperature)
-    pe = PoseEstimator.from_checkpoint(ckpt, device=device, method=estimator, **settings)
+    pe = PoseEstimator.from_checkpoint(ckpt, device=device, method=estimator, refine=refine,
+                                       refine_iterations=refine_iterations, icp=icp,
+                                       icp_iterations=icp_iterations, **settings)
     source, metric_objects, data_settings = eval_source(pe, data_root, split, data_format,
                                                         targets, frames, models)
     split = data_settings["split"]
@@ -332,6 +345,7 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
         "settings": {"checkpoint": str(ckpt), "data": str(data_root), "format": data_format,
                      **data_settings,
                      "estimator": estimator, "mask": mask,
+                     "has_refiner": pe.refiner is not None,
                      **dataclasses.asdict(pe.settings),
                      "max_samples": max_samples, "n_samples": int(len(indices)),
                      "n_instances": int(len(dataset)),
@@ -412,8 +426,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--doe-keypoints", action=argparse.BooleanOptionalAction, default=True,
                    help="confidence-weighted keypoints (--no-doe-keypoints: plain mean)")
     p.add_argument("--temperature", type=float, help="DOE softmax temperature, metres")
-    p.add_argument("--mask", choices=("gt", "noisy"), default="gt",
-                   help="object masks: ground truth or degraded (default: gt)")
+    p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
+                   help="apply the checkpoint's iterative refiner (default: when it has one)")
+    p.add_argument("--refine-iterations", type=int,
+                   help="refiner iterations (default: the refiner's configured number)")
+    p.add_argument("--icp", action="store_true",
+                   help="finish with point-to-point ICP on the object's depth points")
+    p.add_argument("--icp-iterations", type=int, help="ICP iterations (default: 20)")
+    p.add_argument("--ablation", action="store_true",
+                   help="print the ablation table (SVD / DOE keypoints / DOE pose / + refiner "
+                        "/ + ICP) for ground-truth and noisy masks, instead of one evaluation")
+    p.add_argument("--mask", choices=("gt", "noisy"), default=None,
+                   help="object masks: ground truth or degraded (default: gt; with "
+                        "--ablation: both)")
     p.add_argument("--plots", dest="plots_dir", type=Path, help="write PNG plots here")
     p.add_argument("--max-samples", type=int, help="evaluate at most N evenly spread samples")
     p.add_argument("--batch-size", type=int, default=16)
@@ -436,16 +461,23 @@ def run(args) -> int:
         raise UserError("--frames and --models are for --format ycbv")
     if args.data_format == "ycbv" and args.targets:
         raise UserError("--targets is for --format bop")
-    report = evaluate(args.ckpt, args.data_root, args.split, args.estimator, args.mask,
-                      data_format=args.data_format, targets=args.targets, frames=args.frames,
-                      models=args.models, doe_keypoints=args.doe_keypoints,
-                      temperature=args.temperature,
+    if args.ablation:
+        from rede.ablation import run as run_ablation
+
+        return run_ablation(args, device)
+    report = evaluate(args.ckpt, args.data_root, args.split, args.estimator,
+                      args.mask or "gt", data_format=args.data_format, targets=args.targets,
+                      frames=args.frames, models=args.models, doe_keypoints=args.doe_keypoints,
+                      temperature=args.temperature, refine=args.refine,
+                      refine_iterations=args.refine_iterations, icp=args.icp,
+                      icp_iterations=args.icp_iterations,
                       max_samples=args.max_samples, batch_size=args.batch_size,
                       num_workers=args.workers, device=device, seed=args.seed,
                       json_path=args.json_path, plots_dir=args.plots_dir,
                       progress=not args.quiet)
     s = report["settings"]
-    print(f"{s['estimator']} estimator, {s['mask']} masks, {s['n_samples']} samples "
+    stages = "".join([" + refiner" if s["refine"] else "", " + ICP" if s["icp"] else ""])
+    print(f"{s['estimator']}{stages} estimator, {s['mask']} masks, {s['n_samples']} samples "
           f"({report['failed']} failed) of {s['data']} ({s['format']} {s['split']}"
           + (f", targets {s['targets']}" if s.get("targets") else "") + ")")
     print(report["table"])

@@ -1,4 +1,5 @@
-"""Evaluation plots: accuracy-threshold curves and accuracy against occlusion (matplotlib, Agg).
+"""Evaluation plots: accuracy-threshold curves, accuracy against occlusion and ablation bars
+(matplotlib, Agg).
 
 The curve data are pure functions (:func:`accuracy_curve`, :func:`occlusion_accuracy`), also
 stored in the JSON report; the ``plot_*`` functions draw them with matplotlib's object API
@@ -116,4 +117,38 @@ def plot_occlusion(curves: Mapping[str, dict], path: Path) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title("accuracy against occlusion (samples per bin at the bottom)")
+    return _save(fig, path)
+
+
+def plot_ablation(means: Mapping[str, Mapping[str, Mapping[str, float]]], path: Path) -> Path:
+    """Grouped bars of ablation results, one panel per condition (e.g. the mask source).
+
+    means: {panel title: {variant label: {metric label: percent}}}; within a panel, one
+    group of bars per metric, one bar per variant (in the given order), values on top.
+    """
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.5 * len(means), 4.2))
+    for k, (title, variants) in enumerate(means.items()):
+        ax = fig.add_subplot(1, len(means), k + 1)
+        labels = list(variants)
+        metrics = list(next(iter(variants.values()))) if variants else []
+        width = 0.8 / max(1, len(labels))
+        x = np.arange(len(metrics), dtype=np.float64)
+        for j, label in enumerate(labels):
+            vals = np.array([variants[label].get(m, np.nan) for m in metrics], np.float64)
+            bars = ax.bar(x + (j - (len(labels) - 1) / 2) * width, np.nan_to_num(vals),
+                          width, label=label)
+            for b, v in zip(bars, vals):
+                if np.isfinite(v):
+                    ax.annotate(f"{v:.0f}", (b.get_x() + b.get_width() / 2, v), ha="center",
+                                va="bottom", fontsize=6)
+        ax.set_xticks(x)
+        ax.set_xticklabels(metrics)
+        ax.set_ylim(0, 105)
+        ax.set_ylabel("mean over objects (%)")
+        ax.grid(axis="y", alpha=0.3)
+        ax.set_title(title)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=3,
+                  frameon=False)
     return _save(fig, path)

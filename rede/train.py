@@ -269,10 +269,17 @@ def symmetry_tables(objects, device):
 
 # --------------------------------------------------------------------------- logging
 class RunLog:
-    """``RUN/log.csv`` (append, flushed per row) and optional TensorBoard events."""
+    """``RUN/log.csv`` (append, flushed per row) and optional TensorBoard events.
 
-    def __init__(self, path: Path, keep_before_epoch: int | None, tensorboard: bool):
+    ``keep_before_epoch``: on resuming, keep the existing rows of earlier epochs (None: start
+    a new file); ``fields``: the CSV columns (the first three ``epoch, step, kind``; default
+    this stage's :data:`LOG_FIELDS`).
+    """
+
+    def __init__(self, path: Path, keep_before_epoch: int | None, tensorboard: bool,
+                 fields: tuple[str, ...] = LOG_FIELDS):
         self.path = Path(path)
+        self.fields = tuple(fields)
         rows = []
         if keep_before_epoch is not None and self.path.is_file():
             with open(self.path, newline="") as f:
@@ -281,12 +288,12 @@ class RunLog:
         import io
 
         buf = io.StringIO()
-        w = csv.DictWriter(buf, LOG_FIELDS)
+        w = csv.DictWriter(buf, self.fields, extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
         atomic_write_bytes(self.path, buf.getvalue().encode())
         self._file = open(self.path, "a", newline="")
-        self._csv = csv.DictWriter(self._file, LOG_FIELDS)
+        self._csv = csv.DictWriter(self._file, self.fields)
         self.tb = None
         if tensorboard:
             try:
@@ -296,10 +303,10 @@ class RunLog:
                 pass
 
     def write(self, row: dict) -> None:
-        self._csv.writerow({k: _fmt(row.get(k)) for k in LOG_FIELDS})
+        self._csv.writerow({k: _fmt(row.get(k)) for k in self.fields})
         self._file.flush()
         if self.tb is not None:
-            for k in LOG_FIELDS[3:]:
+            for k in self.fields[3:]:
                 v = row.get(k)
                 if isinstance(v, (int, float)) and v is not None and math.isfinite(v):
                     self.tb.add_scalar(f"{row['kind']}/{k}", v, int(row["step"]))
@@ -329,16 +336,22 @@ def resolve_device(name: str):
     return torch.device(name)
 
 
-def check_resume_config(cfg: TrainConfig, stored: dict, path: Path) -> None:
-    """ConfigError naming the fields where ``cfg`` differs from a checkpoint's config."""
+def check_resume_config(cfg: TrainConfig, stored: dict, path: Path,
+                        options_cls: type = TrainOptions,
+                        resumable: tuple[str, ...] = RESUMABLE_CHANGES) -> None:
+    """ConfigError naming the fields where ``cfg`` differs from a checkpoint's config.
+
+    ``options_cls``: the stage's scalar options, whose defaults fill options added since the
+    checkpoint was written; ``resumable``: the fields that may differ.
+    """
     now = to_dict(cfg)
     # options added since the checkpoint was written take their defaults
-    stored = {**{k: v for k, v in to_dict(TrainOptions()).items() if k not in stored}, **stored}
+    stored = {**{k: v for k, v in to_dict(options_cls()).items() if k not in stored}, **stored}
     diff = sorted(k for k in set(now) | set(stored)
-                  if k not in RESUMABLE_CHANGES and now.get(k) != stored.get(k))
+                  if k not in resumable and now.get(k) != stored.get(k))
     if diff:
         raise ConfigError(f"--resume: the configuration differs from {path} in {diff}; "
-                          f"resume with the stored one (only {list(RESUMABLE_CHANGES)} "
+                          f"resume with the stored one (only {list(resumable)} "
                           f"may change) or train into another folder")
 
 
