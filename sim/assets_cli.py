@@ -1,5 +1,6 @@
 """``rede assets``: object assets. Actions: ``fetch-ycb`` (download the YCB-Video models),
-``list`` (the object table of a source). A ``grasps`` action (grasp sets) comes later.
+``list`` (the object table of a source), ``grasps`` (build and cache the grasp sets the
+pick-from-clutter environment uses).
 
 Follows rede/cli.py's protocol: :func:`add_arguments` (argparse only) and :func:`run`.
 """
@@ -36,8 +37,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="units of a plain mesh folder (default: m)")
 
 
+    p = sub.add_parser("grasps", help="build (and cache) the grasp sets of an object source",
+                       description="Sample antipodal grasps, filter them for collisions and "
+                                   "verify them by simulated lifts with the floating Panda hand; "
+                                   "cached under <cache>/grasps (what rede grasp and the "
+                                   "rede/PickClutter-v0 environment load).")
+    p.add_argument("--objects", default=None, metavar="SRC",
+                   help="'procedural', 'ycb' or a folder of meshes (default: $REDE_YCB_DIR, "
+                        "else procedural)")
+    p.add_argument("--units", default="m", choices=("m", "cm", "mm"),
+                   help="units of a plain mesh folder (default: m)")
+    p.add_argument("--names", nargs="+", default=None, metavar="NAME",
+                   help="only these objects (ids or names)")
+    p.add_argument("--config", type=Path, default=None,
+                   help="YAML with GraspConfig fields (section 'grasps' if present)")
+    p.add_argument("--workers", type=int, default=1, help="parallel build processes (default: 1)")
+    p.add_argument("--draw", type=Path, default=None, metavar="DIR",
+                   help="also draw each grasp set as DIR/<name>.png")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    from sim.config import add_config_arguments
+    from sim.grasps import GraspConfig
+    add_config_arguments(p, GraspConfig)
+
+
 def run(args: argparse.Namespace) -> int:
     action = getattr(args, "assets_action", None)
+    if action == "grasps":
+        return _grasps(args)
     if action == "fetch-ycb":
         return _fetch(args)
     if action == "list":
@@ -63,4 +89,29 @@ def _list(args) -> int:
     for s in specs:
         print(f"{s.obj_id:>3}  {s.name:<26} {s.mass:>8.3f}  {str(s.symmetric).lower():<9} "
               f"{object_diameter(s) * 1000:>11.1f}")
+    return 0
+
+
+def _grasps(args) -> int:
+    from sim.config import build_config, load_yaml
+    from sim.grasps import GraspConfig, build_grasp_sets, draw_grasps
+    from sim.objects import load_mesh, load_objects, select_objects
+    section = None
+    if args.config is not None and isinstance(load_yaml(args.config).get("grasps"), dict):
+        section = "grasps"
+    cfg = build_config(GraspConfig, args, args.config, section)
+    specs = load_objects(args.objects, units=args.units)
+    if args.names:
+        specs = select_objects(specs, args.names)
+    sets = build_grasp_sets(specs, cfg, progress=not args.quiet, workers=args.workers)
+    print(f"{'id':>3}  {'name':<26} {'grasps':>6} {'simulated':>9} {'seconds':>8}")
+    for s in specs:
+        g = sets[s.obj_id]
+        print(f"{s.obj_id:>3}  {s.name:<26} {len(g):>6} {g.stats.get('simulated', 0):>9} "
+              f"{g.stats.get('seconds', 0.0):>8.1f}")
+        if args.draw is not None:
+            draw_grasps(load_mesh(s), g, args.draw / f"{s.name}.png", title=f"{s.name}: {len(g)} grasps")
+    empty = [s.name for s in specs if not len(sets[s.obj_id])]
+    if empty:
+        print(f"no grasp fits the hand for: {', '.join(empty)}")
     return 0
