@@ -8,8 +8,10 @@ fail or the step limit is reached (VGN's clutter-removal protocol).  Per step th
 estimates the visible objects, :func:`sim.pose_sources.choose_target` takes the best one that
 the planner can grasp, and the environment executes the pick.
 
-Report (printed, and written as JSON): ``grasp_success_rate`` (successful picks / picks, a
-fraction), ``percent_cleared`` (objects picked / objects dropped, percent), ``episodes`` and
+Report (printed, and written as JSON): ``grasp_success_rate`` (successful grasps / grasps
+executed, a fraction: VGN's definition, steps without a valid grasp are not grasps),
+``step_success_rate`` (successful picks / all steps, ``no_valid_grasp`` included),
+``percent_cleared`` (objects picked / objects dropped, percent), ``episodes`` and
 ``picks`` (one record each), ``per_object`` and ``per_failure`` tables, ``adds_bins`` (pick
 success per ADD-S bin of the acted-on pose), ``timing`` (picks per minute, wall clock).  A
 PNG beside the JSON plots success against ADD-S.  ``--video`` saves the viewing camera
@@ -118,6 +120,7 @@ def summarize(episodes: list[dict], picks: list[dict], source: str, robot: str) 
     """The report (see the module docstring) from episode and pick records."""
     n = len(picks)
     succ = sum(p["success"] for p in picks)
+    executed = sum(p["outcome"] != "no_valid_grasp" for p in picks)
     dropped = sum(e["objects"] for e in episodes)
     picked = sum(e["picked"] for e in episodes)
     per_object: dict[str, dict] = {}
@@ -142,7 +145,9 @@ def summarize(episodes: list[dict], picks: list[dict], source: str, robot: str) 
     sim_s = sum(p["sim_seconds"] for p in picks)
     return {
         "pose_source": source, "robot": robot,
-        "grasp_success_rate": succ / n if n else 0.0,
+        "grasp_success_rate": succ / executed if executed else 0.0,
+        "step_success_rate": succ / n if n else 0.0,
+        "n_grasps_executed": executed,
         "percent_cleared": 100.0 * picked / dropped if dropped else 0.0,
         "n_episodes": len(episodes), "n_picks": n, "n_successes": succ,
         "objects_dropped": dropped, "objects_picked": picked,
@@ -158,7 +163,9 @@ def format_report(rep: dict) -> str:
     """Human-readable tables of a report."""
     lines = [f"pose source {rep['pose_source']}, robot {rep['robot']}: "
              f"{rep['n_episodes']} episodes, {rep['n_picks']} picks",
-             f"grasp success rate {rep['grasp_success_rate']:.3f}   "
+             f"grasp success rate {rep['grasp_success_rate']:.3f} "
+             f"({rep['n_successes']}/{rep['n_grasps_executed']} grasps executed; "
+             f"{rep['step_success_rate']:.3f} of all steps)   "
              f"percent cleared {rep['percent_cleared']:.1f} %   "
              f"{rep['timing']['picks_per_minute']:.1f} picks/min",
              "", f"{'object':26s} {'picks':>6s} {'success':>8s}"]

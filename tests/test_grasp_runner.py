@@ -1,0 +1,78 @@
+"""``rede grasp``: the report's arithmetic, the CLI end to end (JSON, plot, video), errors;
+``rede assets grasps``."""
+import json
+
+import pytest
+import yaml
+
+from rede.cli import main
+from sim.grasp_runner import summarize
+from sim.task import FAILURES
+
+
+def pick(obj, outcome, adds=None, seed=0):
+    return {"episode_seed": seed, "step": 0, "obj_id": 1, "object": obj, "outcome": outcome,
+            "success": outcome == "success", "adds": adds, "score": 1.0, "sim_seconds": 2.0,
+            "wall_seconds": 1.5}
+
+
+def test_summary_rates_tables_and_adds_bins():
+    picks = [pick("a", "success", 0.002), pick("a", "missed", 0.03), pick("b", "success", 0.004),
+             pick("b", "no_valid_grasp", 0.001), pick("b", "success", None)]
+    episodes = [{"seed": 0, "objects": 3, "picked": 2}, {"seed": 1, "objects": 2, "picked": 1}]
+    rep = summarize(episodes, picks, "oracle", "hand")
+    assert rep["grasp_success_rate"] == pytest.approx(3 / 4)    # 4 grasps were executed
+    assert rep["step_success_rate"] == pytest.approx(3 / 5)
+    assert rep["percent_cleared"] == pytest.approx(60.0)
+    assert rep["per_object"]["b"] == {"picks": 3, "successes": 2, "success_rate": pytest.approx(2 / 3)}
+    assert set(rep["per_failure"]) == set(FAILURES)
+    assert rep["per_failure"]["missed"]["count"] == 1
+    first = rep["adds_bins"][0]                                  # 0-5 mm
+    assert (first["picks"], first["successes"]) == (3, 2)
+    assert sum(b["picks"] for b in rep["adds_bins"]) == 4        # the grasp action has no ADD-S
+    assert rep["timing"]["picks_per_minute"] == pytest.approx(60 * 5 / 7.5)
+
+
+def test_cli_writes_report_plot_and_video(ycb_dir, cache_dir, tmp_path, capsys):
+    cfg = {"env": {"width": 160, "height": 120, "min_visible_pixels": 15,
+                   "object_filter": "graspable",
+                   "grasp": {"n_candidates": 300, "max_simulated": 8, "trials": 2}}}
+    (tmp_path / "env.yaml").write_text(yaml.safe_dump(cfg))
+    out = tmp_path / "report.json"
+    rc = main(["grasp", "--episodes", "1", "--objects-per-episode", "2", "--pose-source",
+               "centroid", "--objects", str(ycb_dir), "--object-names", "foam_brick",
+               "tomato_soup_can", "--config", str(tmp_path / "env.yaml"), "--json", str(out),
+               "--video", str(tmp_path / "run.mp4"), "--quiet"])
+    assert rc == 0
+    rep = json.loads(out.read_text())
+    for key in ("grasp_success_rate", "percent_cleared", "episodes", "picks", "per_object",
+                "per_failure", "adds_bins"):
+        assert key in rep
+    assert 0 <= rep["grasp_success_rate"] <= 1 and len(rep["episodes"]) == 1
+    assert rep["episodes"][0]["objects"] == 2 and rep["picks"]
+    assert all(p["adds"] is None for p in rep["picks"])         # model-free: no pose
+    assert (tmp_path / "report_adds.png").stat().st_size > 1000
+    text = capsys.readouterr().out
+    assert "grasp success rate" in text and "percent cleared" in text
+    video = tmp_path / "run.mp4" if (tmp_path / "run.mp4").exists() else tmp_path / "run.gif"
+    assert video.stat().st_size > 1000
+    if video.suffix == ".gif":
+        assert "GIF instead" in text
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    assert main(["grasp", "--pose-source", "rede"]) == 2
+    assert "needs --ckpt" in capsys.readouterr().err
+    assert main(["grasp", "--pose-source", "rede", "--ckpt", str(tmp_path / "no.pt")]) == 2
+    assert "not found" in capsys.readouterr().err
+
+
+def test_assets_grasps_builds_and_lists(ycb_dir, cache_dir, tmp_path, capsys):
+    rc = main(["assets", "grasps", "--objects", str(ycb_dir), "--names", "foam_brick",
+               "--n-candidates", "200", "--max-simulated", "4", "--trials", "2", "--quiet",
+               "--draw", str(tmp_path)])
+    assert rc == 0
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if "061_foam_brick" in ln)
+    assert int(line.split()[2]) > 0
+    assert (tmp_path / "061_foam_brick.png").is_file()
+    assert list((cache_dir / "grasps").glob("061_foam_brick-*.npz"))
