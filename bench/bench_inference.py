@@ -1,4 +1,4 @@
-"""Time REDE inference per object: preprocessing, network forward pass and DOE pose solver.
+"""Time REDE inference per object: preprocessing, network, DOE, refiner and ICP.
 
 For each batch size B (objects of one frame estimated together) it times, median over
 repeats after a warm-up, on synthetic inputs of the checkpoint's (or the light preset's) sizes:
@@ -7,13 +7,20 @@ repeats after a warm-up, on synthetic inputs of the checkpoint's (or the light p
 - ``network``: :class:`rede.network.REDENet` forward pass on B crops;
 - ``doe``: :func:`rede.doe.estimate_pose` (keypoints, solver bank, candidate residuals,
   aggregation) on the network's output;
+- ``refiner``: :func:`rede.refiner.refine` (the checkpoint's refiner, else an untrained one
+  of ``--refiner-preset``: the cost does not depend on the weights) from the DOE pose;
+- ``icp``: :func:`rede.icp.icp` (the estimator's settings) from the refined pose, with the
+  mean number of iterations it ran (it stops early once every object has converged);
 - ``score``: the pose score of :class:`rede.api.PoseEstimator`;
+- ``full``: :meth:`rede.api.PoseEstimator.estimate_batch` with refiner and ICP on (the one
+  inference path, which also checks that the pieces add up);
 
-and prints milliseconds per object and the DOE's share of network + DOE.  Target: network +
-DOE <= 30 ms per object on the CPU.
+and prints milliseconds per call, each stage's share of network + DOE + refiner + ICP, and
+milliseconds per object.  Target: network + DOE + refiner <= 30 ms per object on the CPU
+(ICP is optional and reported on its own).
 
     python bench/bench_inference.py --batch-sizes 1 16 --threads 2
-    python bench/bench_inference.py --ckpt runs/light/best.pt
+    python bench/bench_inference.py --ckpt runs/ycb_ref/refined.pt
 """
 from __future__ import annotations
 
@@ -49,6 +56,26 @@ def _box_surface(n: int, half, rng: np.random.Generator) -> np.ndarray:
     axis = rng.integers(0, 3, n)
     p[np.arange(n), axis] = np.where(rng.random(n) < 0.5, -1.0, 1.0) * half[axis]
     return p
+
+
+def _with_refiner(est, args):
+    """``est`` with refiner and ICP on (an untrained refiner when it has none)."""
+    import dataclasses
+
+    from rede.api import PoseEstimator
+    from rede.refiner import PoseRefiner, RefinerConfig
+
+    refiner = est.refiner
+    if refiner is None:
+        torch.manual_seed(0)
+        refiner = PoseRefiner(RefinerConfig(preset=args.refiner_preset,
+                                            n_objects=len(est.objects),
+                                            emb_dim=est.model.cfg.emb_dim)).eval()
+    settings = dataclasses.replace(est.settings, refine=True, icp=True,
+                                   refine_iterations=args.refine_iterations,
+                                   icp_iterations=args.icp_iterations)
+    return PoseEstimator(est.model, est.objects, est.data_cfg, settings, est.device,
+                         refiner=refiner)
 
 
 def _estimator(args):
@@ -108,6 +135,11 @@ def main(argv: list[str] | None = None) -> int:
                         "estimator's setting)")
     p.add_argument("--n-residual-model-points", type=int, default=None,
                    help="model points scoring the DOE candidates (0: all)")
+    p.add_argument("--refiner-preset", default="light",
+                   help="untrained refiner to time when the checkpoint has none")
+    p.add_argument("--refine-iterations", type=int, default=None,
+                   help="refiner iterations (default: the refiner's, 2)")
+    p.add_argument("--icp-iterations", type=int, default=20, help="ICP iterations (at most)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--repeats", type=int, default=5)
@@ -116,27 +148,32 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
 
-    from rede.api import predict_pose
     from rede.data import crop_and_sample
     from rede.doe import estimate_pose
+    from rede.icp import icp
+    from rede.refiner import refine
 
-    est = _estimator(args)
+    est = _with_refiner(_estimator(args), args)
     est.model.eval()
     cfg, s = est.data_cfg, est.settings
+    n_refine = est.refiner.cfg.iterations if s.refine_iterations is None else s.refine_iterations
     rng = np.random.default_rng(0)
     rgb, depth, mask, K = _frame(rng)
     crop_ms, crop = _timed(lambda: crop_and_sample(rgb, depth, mask, K, cfg,
                                                    np.random.default_rng(0)), device,
                            args.repeats)
+    M = est.model_points(torch.tensor(est.obj_ids[:1])).shape[1]
     print(f"device {device}, {torch.get_num_threads()} threads, preset "
           f"{est.model.cfg.preset}, N={cfg.num_points} points, {cfg.crop_size} px crops, "
-          f"M={est.model_points(torch.tensor(est.obj_ids[:1])).shape[1]} model points, method {s.method}, residual subsets "
-          f"{s.n_residual_points} scene / {s.n_model_points} model points; "
-          f"median of {args.repeats}")
+          f"M={M} model points, method {s.method}, residual subsets {s.n_residual_points} "
+          f"scene / {s.n_model_points} model points, refiner {est.refiner.cfg.preset} x "
+          f"{n_refine}, ICP <= {s.icp_iterations} it.; median of {args.repeats}")
     print(f"crop_and_sample (640x480 frame, 120 px object): {crop_ms:.2f} ms per object")
-    print(f"{'B':>3} | {'network':>9} {'doe':>9} {'score':>9} | {'net+doe':>9} "
-          f"{'ms/obj':>8} {'doe %':>6} | target <= {TARGET_MS:.0f} ms/obj")
-    print("-" * 78)
+    head = (f"{'B':>3} | {'network':>8} {'doe':>8} {'refiner':>8} {'icp':>8} {'it.':>4} "
+            f"{'score':>7} {'full':>8} | {'net %':>5} {'doe %':>5} {'ref %':>5} {'icp %':>5} | "
+            f"{'ms/obj':>6} {'+icp':>6} | target <= {TARGET_MS:.0f} ms/obj")
+    print(head)
+    print("-" * len(head))
     ids = est.obj_ids
     for B in args.batch_sizes:
         obj = torch.tensor([ids[i % len(ids)] for i in range(B)])
@@ -158,15 +195,26 @@ def main(argv: list[str] | None = None) -> int:
                                      n_model_points=s.n_model_points, generator=g)
 
             doe_ms, pose = _timed(doe, device, args.repeats)
+            ref_ms, (R, t) = _timed(lambda: refine(est.refiner, batch["points"],
+                                                   out["embedding"], pose.R, pose.t, idx,
+                                                   n_refine), device, args.repeats)
+            icp_ms, (_, _, info) = _timed(lambda: icp(
+                R.double(), t.double(), mp, batch["points"], iterations=s.icp_iterations,
+                max_distance=s.icp_max_distance, min_distance=s.icp_min_distance,
+                trim=s.icp_trim), device, args.repeats)
             score_ms, _ = _timed(lambda: est.score(batch, pose), device, args.repeats)
-            total_ms, _ = _timed(lambda: predict_pose(
-                est.model, batch["rgb"], batch["points"], batch["choose"], idx, kps, mp, s,
-                torch.Generator(device).manual_seed(0)), device, args.repeats)
-        per_obj = total_ms / B
+            full_ms, _ = _timed(lambda: est.estimate_batch(
+                batch, torch.Generator(device).manual_seed(0)), device, args.repeats)
+        parts = net_ms + doe_ms + ref_ms + icp_ms
+        per_obj = (net_ms + doe_ms + ref_ms) / B
         flag = "ok" if per_obj <= TARGET_MS else "over"
-        print(f"{B:>3} | {net_ms:>9.2f} {doe_ms:>9.2f} {score_ms:>9.2f} | {total_ms:>9.2f} "
-              f"{per_obj:>8.2f} {100 * doe_ms / (net_ms + doe_ms):>5.1f}% | {flag}")
-    print("(columns: ms per call of B objects; ms/obj = network + DOE per object)")
+        iters = float(info["object_iterations"].double().mean())
+        print(f"{B:>3} | {net_ms:>8.2f} {doe_ms:>8.2f} {ref_ms:>8.2f} {icp_ms:>8.2f} "
+              f"{iters:>4.0f} {score_ms:>7.2f} {full_ms:>8.2f} | "
+              + " ".join(f"{100 * x / parts:>5.1f}" for x in (net_ms, doe_ms, ref_ms, icp_ms))
+              + f" | {per_obj:>6.2f} {parts / B:>6.2f} | {flag}")
+    print("(columns: ms per call of B objects; full = estimate_batch with refiner and ICP; "
+          "ms/obj = network + DOE + refiner per object, +icp with ICP)")
     return 0
 
 

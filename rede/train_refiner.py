@@ -174,7 +174,6 @@ def train_refiner(cfg: RefinerTrainConfig, ckpt: str | Path, data_root: str | Pa
     estimator's validation metrics or None, "margin_met": bool or None (no validation),
     "step": int, "epochs_run": int}.
     """
-    import numpy as np
     import torch
     import yaml
     from torch.utils.data import DataLoader
