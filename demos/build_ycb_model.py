@@ -1,0 +1,75 @@
+"""Rebuild the shipped YCB model in one command (the recipe of ``checkpoints/ycb_light``).
+
+    python demos/build_ycb_model.py --objects ../shared/ycb [--data data/ycb_sim] [--runs runs]
+
+Stages (each resumes where an interrupted run stopped; all settings in configs/ycb_sim/):
+1. ``rede datagen`` the training split (seed 1000) and a held-out test split of heavy clutter
+   (6-10 objects per scene, seed 2000);
+2. ``rede train`` the light estimator (configs/ycb_sim/train.yaml, one torch thread);
+3. ``rede train-refiner`` the iterative refiner on the estimator's poses;
+4. ``rede eval`` and ``rede eval --ablation`` on the test split; the checkpoint, its configs
+   and the report (JSON and plots) are copied to ``checkpoints/ycb_light/``.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = REPO / "configs" / "ycb_sim"
+
+
+def rede(*args) -> None:
+    from rede.cli import main
+    print("$ rede " + " ".join(map(str, args)), flush=True)
+    rc = main([str(a) for a in args])
+    if rc:
+        raise SystemExit(f"rede {args[0]} failed with exit code {rc}")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--objects", default=os.environ.get("REDE_YCB_DIR"), required="REDE_YCB_DIR" not in os.environ,
+                   help="YCB objects folder (default: $REDE_YCB_DIR)")
+    p.add_argument("--data", type=Path, default=REPO / "data" / "ycb_sim", help="data set folder")
+    p.add_argument("--runs", type=Path, default=REPO / "runs", help="training runs folder")
+    p.add_argument("--ship", type=Path, default=REPO / "checkpoints" / "ycb_light",
+                   help="where the checkpoint and its report are copied")
+    p.add_argument("--skip-refiner", action="store_true", help="ship the estimator alone")
+    a = p.parse_args(argv)
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+    for split in ("train", "test"):
+        rede("datagen", "--config", CONFIGS / f"datagen_{split}.yaml", "--objects", a.objects,
+             "--out", a.data, "--resume")
+    est_run, ref_run = a.runs / "ycb_sim", a.runs / "ycb_sim_refiner"
+    train_args = ["--data", a.data, "--split", "train", "--out", est_run, "--config",
+                  CONFIGS / "train.yaml", "--threads", "1"]
+    rede("train", *train_args, *(["--resume"] if (est_run / "last.pt").is_file() else []))
+    ckpt = est_run / "best.pt"
+    if not a.skip_refiner:
+        ref_args = ["--data", a.data, "--split", "train", "--ckpt", ckpt, "--out", ref_run,
+                    "--config", CONFIGS / "refiner.yaml", "--threads", "1"]
+        rede("train-refiner", *ref_args, *(["--resume"] if (ref_run / "last.pt").is_file() else []))
+        ckpt = ref_run / "refined.pt"
+    a.ship.mkdir(parents=True, exist_ok=True)
+    shipped = a.ship / "model.pt"
+    shutil.copyfile(ckpt, shipped.with_suffix(".pt.tmp"))
+    os.replace(shipped.with_suffix(".pt.tmp"), shipped)
+    for cfg in CONFIGS.glob("*.yaml"):
+        shutil.copyfile(cfg, a.ship / cfg.name)
+    report = a.ship / "report"
+    rede("eval", "--data", a.data, "--split", "test", "--ckpt", shipped, "--json",
+         report / "eval.json", "--plots", report, "--threads", "1")
+    rede("eval", "--ablation", "--data", a.data, "--split", "test", "--ckpt", shipped, "--json",
+         report / "ablation.json", "--threads", "1")
+    print(f"shipped {shipped} ({shipped.stat().st_size / 1e6:.1f} MB) with its report in {report}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
