@@ -28,13 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.task import FAILURES
-
 ADDS_BINS_MM = (0.0, 5.0, 10.0, 20.0, 40.0, 80.0, float("inf"))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from sim.pose_sources import POLICIES, SOURCES
+    SOURCES, POLICIES = ("oracle", "noisy", "rede", "centroid"), ("score", "topmost")  # cheap
     parser.add_argument("--episodes", type=int, default=10, help="episodes to run (default: 10)")
     parser.add_argument("--objects-per-episode", type=int, nargs="+", default=[5], metavar="N",
                         help="objects per pile: N, or MIN MAX (default: 5)")
@@ -118,6 +116,7 @@ def run_episode(env, source, seed: int, policy: str = "score", log=None) -> tupl
 
 def summarize(episodes: list[dict], picks: list[dict], source: str, robot: str) -> dict:
     """The report (see the module docstring) from episode and pick records."""
+    from sim.task import FAILURES
     n = len(picks)
     succ = sum(p["success"] for p in picks)
     executed = sum(p["outcome"] != "no_valid_grasp" for p in picks)

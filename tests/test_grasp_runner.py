@@ -76,3 +76,13 @@ def test_assets_grasps_builds_and_lists(ycb_dir, cache_dir, tmp_path, capsys):
     assert int(line.split()[2]) > 0
     assert (tmp_path / "061_foam_brick.png").is_file()
     assert list((cache_dir / "grasps").glob("061_foam_brick-*.npz"))
+
+
+def test_cli_choices_match_the_pose_sources():
+    import argparse
+    from sim import grasp_runner, pose_sources
+    p = argparse.ArgumentParser()
+    grasp_runner.add_arguments(p)
+    acts = {a.dest: a for a in p._actions}
+    assert tuple(acts["pose_source"].choices) == pose_sources.SOURCES
+    assert tuple(acts["target_policy"].choices) == pose_sources.POLICIES
