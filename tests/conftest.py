@@ -32,3 +32,20 @@ def cache_dir(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("rede_cache")
     os.environ["REDE_CACHE_DIR"] = str(d)
     return d
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One torch thread per test module: CI has two cores and the data loaders use them too."""
+    import torch
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    """The tiny ray-cast BOP data set of tests/fixtures_rede.py, built once per test module."""
+    import fixtures_rede
+    return fixtures_rede.build(tmp_path_factory.mktemp("bop"))

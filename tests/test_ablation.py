@@ -17,19 +17,6 @@ N = 8
 KEYS = ("adds_auc", "add_s_auc", "adds_below_2cm")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    return fixtures_rede.build(tmp_path_factory.mktemp("bop"))
-
-
 @pytest.fixture(scope="module")
 def ckpts(root, tmp_path_factory):
     """(estimator best.pt, refined.pt) of tiny runs."""

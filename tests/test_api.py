@@ -14,19 +14,6 @@ from rede.checkpoint import CheckpointError
 from sim.config import ConfigError
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    return fixtures_rede.build(tmp_path_factory.mktemp("bop"))
-
-
 @pytest.fixture(scope="module")
 def ckpt(root, tmp_path_factory):
     out = tmp_path_factory.mktemp("run")

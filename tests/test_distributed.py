@@ -26,14 +26,6 @@ REPO = Path(__file__).resolve().parents[1]
 SPLIT = fixtures_rede.SPLIT
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 # --------------------------------------------------------------------------- plumbing
 def test_launch_env_parsing():
     assert launch_env({}) is None

@@ -15,19 +15,6 @@ from rede.plots import accuracy_curve, occlusion_accuracy
 SPLIT = fixtures_rede.SPLIT
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    return fixtures_rede.build(tmp_path_factory.mktemp("bop"))
-
-
 @pytest.fixture(scope="module")
 def ckpt(root, tmp_path_factory):
     out = tmp_path_factory.mktemp("run")

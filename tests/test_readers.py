@@ -31,14 +31,6 @@ FIRST_SCENE = 48                                      # YCB-Video's test scenes 
 CFG = DataConfig(num_points=128, crop_size=32, min_valid_points=20)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def generated(ycb_dir, cache_dir, tmp_path_factory):
     """One generated scene (2 views, cracker box + soup can) in the google_16k mesh frame."""

@@ -25,19 +25,6 @@ SPLIT = fixtures_rede.SPLIT
 TINY_REFINER = dict(point_dims=(32, 64), fusion_dim=64, global_dim=128, head_dims=(64, 32))
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    return fixtures_rede.build(tmp_path_factory.mktemp("bop"))
-
-
 @pytest.fixture(scope="module")
 def ckpt(root, tmp_path_factory):
     out = tmp_path_factory.mktemp("run")

@@ -287,16 +287,7 @@ def test_degenerate_inputs_give_finite_values_and_gradients():
         refiner.zero_grad()
 
 
-@pytest.fixture
-def one_thread():
-    """Small GEMMs: one thread is faster than several fighting over shared cores."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-def test_refiner_learns_to_lower_add(scenes, one_thread):
+def test_refiner_learns_to_lower_add(scenes):
     """A few hundred CPU steps on perturbed ground truth lower the held-out ADD(-S)."""
     torch.manual_seed(0)
     cfg = RefinerConfig(n_objects=3, emb_dim=E, **TINY)

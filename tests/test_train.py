@@ -19,19 +19,6 @@ from rede.data import BOPFrameSource
 from sim.config import ConfigError, build_config
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)     # the test machine's cores are shared: avoid oversubscription
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    return fixtures_rede.build(tmp_path_factory.mktemp("bop"))
-
-
 @pytest.fixture(scope="module")
 def trained(root, tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
