@@ -3,7 +3,7 @@
 # Top-level keys are TrainConfig fields (also command-line flags, which override them);
 # the loss / network / data sections are rede.loss.LossConfig, rede.network.NetworkConfig
 # and rede.data.DataConfig.
-epochs: 16
+epochs: 12
 batch_size: 16
 lr: 0.001
 weight_decay: 0.0
