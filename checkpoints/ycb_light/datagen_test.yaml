@@ -1,0 +1,8 @@
+# Held-out test split of heavy clutter (at least 6 objects per scene, other seeds)
+split: test
+scenes: 20
+views: 4
+seed: 2000
+workers: 2
+scene:
+  objects_per_scene: [6, 10]

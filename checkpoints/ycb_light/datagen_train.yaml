@@ -1,0 +1,8 @@
+# Training split of the shipped YCB model (rede datagen --config this.yaml --objects YCB --out DATA)
+split: train
+scenes: 150
+views: 8
+seed: 1000            # test split uses 2000: disjoint seeds
+workers: 2
+scene:
+  objects_per_scene: [4, 10]

@@ -1,0 +1,44 @@
+# The shipped YCB model (CPU, about an hour on 2 cores; run with --threads 1): the light network on 256-point, 96 px crops.
+#   rede train --data data/ycb_sim --split train --out runs/ycb_sim --config configs/ycb_sim/train.yaml
+# Top-level keys are TrainConfig fields (also command-line flags, which override them);
+# the loss / network / data sections are rede.loss.LossConfig, rede.network.NetworkConfig
+# and rede.data.DataConfig.
+epochs: 12
+batch_size: 16
+lr: 0.001
+weight_decay: 0.0
+lr_schedule: cosine
+lr_min: 0.00001
+grad_clip: 10.0
+num_workers: 2
+seed: 0
+val_split: null          # or a split of the same data set; null: hold out val_fraction of the scenes
+val_fraction: 0.1
+val_max_samples: 300
+temperature: 0.002       # DOE softmax temperature, metres
+n_residual_points: 128   # DOE candidate scoring on point subsets (speed)
+n_residual_model_points: 256
+pose_loss_start_epoch: 6 # offsets only before this epoch
+device: auto
+max_steps_per_epoch: null
+log_every: 10
+tensorboard: false
+
+loss:
+  alpha: 0.01
+  beta: 0.1
+  smooth_l1_beta: 0.01   # metres: L1 beyond 1 cm (1.0 would be MSE on these scales)
+  use_pose_loss: true
+
+network:
+  preset: light          # n_objects / num_keypoints come from the data set
+
+data:
+  num_points: 256
+  crop_size: 96
+  min_visib_fract: 0.1
+  min_valid_points: 30
+  mask_source: gt
+  augment: true
+  n_model_points: 500
+  n_fps_keypoints: 8
