@@ -72,6 +72,9 @@ class RenderConfig:
     shading: str = field(default="fast", metadata={
         "help": "fast: Lambert + Blinn-Phong; pbr: pyrender's PBR shader (slower)",
         "choices": SHADINGS})
+    msaa: int = field(default=0, metadata={
+        "help": "multisample anti-aliasing samples of the colour pass (pyrender: 4); 0 is "
+                "about 40 % less CPU per frame on Mesa's llvmpipe"})
     point_lights: tuple[int, int] = field(default=(1, 3), metadata={
         "help": "inclusive range of the number of point lights"})
     spot_lights: tuple[int, int] = field(default=(0, 1), metadata={
@@ -106,6 +109,8 @@ class RenderConfig:
         "help": "folder of background images (for background=image)"})
 
     def __post_init__(self):
+        if self.msaa not in (0, 2, 4, 8):
+            raise RenderError(f"RenderConfig.msaa must be 0, 2, 4 or 8, got {self.msaa!r}")
         if self.shading not in SHADINGS:
             raise RenderError(f"RenderConfig.shading must be one of {SHADINGS}, got "
                               f"{self.shading!r}")
@@ -395,6 +400,30 @@ def _fast_program_cache():
 
 # ----------------------------------------------------------------------------- the renderer
 
+def _set_msaa(renderer, samples: int) -> None:
+    """Make one pyrender ``Renderer`` build its colour framebuffer with ``samples`` samples.
+
+    pyrender 0.1.45 hard-codes 4 in ``_configure_main_framebuffer``; this wraps that method of
+    this instance only, swapping the GL call it makes for the duration of the call.
+    """
+    if samples == 4:
+        return
+    import pyrender.renderer as pr_renderer
+
+    configure = renderer._configure_main_framebuffer
+
+    def configure_with_samples():
+        storage = pr_renderer.glRenderbufferStorageMultisample
+        pr_renderer.glRenderbufferStorageMultisample = (
+            lambda target, _samples, fmt, w, h: storage(target, samples, fmt, w, h))
+        try:
+            configure()
+        finally:
+            pr_renderer.glRenderbufferStorageMultisample = storage
+
+    renderer._configure_main_framebuffer = configure_with_samples
+
+
 class Renderer:
     """Renders scenes with one offscreen pyrender context; create it inside the worker."""
 
@@ -410,6 +439,7 @@ class Renderer:
         self.intrinsics = intr.with_overrides(fx=cfg.fx, fy=cfg.fy, cx=cfg.cx, cy=cfg.cy)
         self.width, self.height = self.intrinsics.width, self.intrinsics.height
         self._gl = pyrender.OffscreenRenderer(self.width, self.height)
+        _set_msaa(self._gl._renderer, cfg.msaa)
         if cfg.shading == "fast":
             self._gl._renderer._program_cache = _fast_program_cache()
         self._meshes: dict = {}   # (path, scale, rgba, spec) -> (pyrender.Mesh, (V, 3) vertices)

@@ -6,6 +6,7 @@ box, the mug on its own.
 """
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pybullet_data
 import pytest
@@ -152,7 +153,7 @@ def test_kelvin_to_rgb_warm_to_cold():
 
 @pytest.mark.parametrize("kwargs", [dict(shading="raytrace"), dict(background="image"),
                                     dict(point_lights=(3, 1)), dict(point_lights=(0, 9)),
-                                    dict(ambient=(-1, 0.2))])
+                                    dict(ambient=(-1, 0.2)), dict(msaa=3)])
 def test_bad_render_config_is_a_user_error(kwargs):
     with pytest.raises(RenderError):
         RenderConfig(**kwargs)
@@ -215,3 +216,19 @@ def test_background_images_and_scaled_image_size(scene, tmp_path):
     assert 0.02 < empty.mean() < 0.9
     assert np.all(out.rgb[empty] == colour)
     assert set(np.unique(out.inst)) == {-1, BOX, CAN, MUG}
+
+
+def test_msaa_only_changes_the_colour_at_edges(renderer, scene, frame):
+    """msaa=4 (pyrender's own) and the default 0 give the same labels and depth; colours
+    differ only along silhouette edges."""
+    from sim.render import Renderer
+    state, T = scene
+    with Renderer(CameraIntrinsics(), RenderConfig(msaa=4)) as r4:
+        r4.set_scene(state, np.random.default_rng(0))
+        out4 = r4.render(T)
+    np.testing.assert_array_equal(out4.inst, frame.inst)
+    np.testing.assert_allclose(out4.depth, frame.depth, atol=1e-4)
+    diff = np.abs(out4.rgb.astype(int) - frame.rgb.astype(int)).max(-1) > 8
+    edges = cv2.dilate(cv2.Canny(frame.inst.astype(np.uint8) * 40, 1, 1), np.ones((3, 3), np.uint8)) > 0
+    assert diff.any(), "4x MSAA should smooth some edge pixels"
+    assert (diff & ~edges).mean() < 0.01
