@@ -87,11 +87,8 @@ def _key(k):
 
 def mask_bbox(mask: np.ndarray) -> list[int]:
     """(H, W) bool -> BOP bbox [x, y, w, h], or [-1, -1, -1, -1] when empty."""
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
-        return [-1, -1, -1, -1]
-    x0, y0 = int(xs.min()), int(ys.min())
-    return [x0, y0, int(xs.max()) - x0 + 1, int(ys.max()) - y0 + 1]
+    x, y, w, h = cv2.boundingRect(np.ascontiguousarray(mask, bool).view(np.uint8))
+    return [-1, -1, -1, -1] if w == 0 else [int(x), int(y), int(w), int(h)]
 
 
 def pose_to_bop(T_cam_model: np.ndarray) -> dict:
@@ -429,12 +426,13 @@ class SceneWriter:
         gts, infos = [], []
         for gt_id in range(n):
             m_all, m_vis = np.asarray(amodal[gt_id], bool), np.asarray(visib[gt_id], bool)
-            cv2.imwrite(str(self.tmp / "mask" / f"{stem}_{gt_id:06d}.png"), m_all.astype(np.uint8) * 255)
-            cv2.imwrite(str(self.tmp / "mask_visib" / f"{stem}_{gt_id:06d}.png"), m_vis.astype(np.uint8) * 255)
-            px_all, px_vis = int(m_all.sum()), int(m_vis.sum())
+            png = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+            cv2.imwrite(str(self.tmp / "mask" / f"{stem}_{gt_id:06d}.png"), m_all.view(np.uint8) * 255, png)
+            cv2.imwrite(str(self.tmp / "mask_visib" / f"{stem}_{gt_id:06d}.png"), m_vis.view(np.uint8) * 255, png)
+            px_all, px_vis = int(np.count_nonzero(m_all)), int(np.count_nonzero(m_vis))
             gts.append({**pose_to_bop(T_cam_models[gt_id]), "obj_id": int(obj_ids[gt_id])})
             infos.append({"bbox_obj": mask_bbox(m_all), "bbox_visib": mask_bbox(m_vis),
-                          "px_count_all": px_all, "px_count_valid": int((m_all & valid).sum()),
+                          "px_count_all": px_all, "px_count_valid": int(np.count_nonzero(m_all & valid)),
                           "px_count_visib": px_vis,
                           "visib_fract": float(px_vis / px_all) if px_all > 0 else 0.0})
         self.scene_gt[im_id] = gts
