@@ -26,9 +26,10 @@ def ycb_dir() -> Path:
     return d
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="session", autouse=True)
 def cache_dir(tmp_path_factory) -> Path:
-    """One cache folder (procedural meshes, VHACD results) shared by the whole test session."""
+    """One fresh cache folder (procedural meshes, hulls, grasp sets) for the whole test session,
+    so that the tests never lean on what an earlier run left in ~/.cache (CI starts empty)."""
     d = tmp_path_factory.mktemp("rede_cache")
     os.environ["REDE_CACHE_DIR"] = str(d)
     return d
