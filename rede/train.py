@@ -262,7 +262,7 @@ def symmetry_tables(objects, device):
     mask[:, 0] = True
     for k, s in enumerate(syms):
         if len(s):
-            T[k, 1:1 + len(s)] = torch.as_tensor(s, dtype=torch.float32)
+            T[k, 1:1 + len(s)] = torch.tensor(s.tolist(), dtype=torch.float32)
             mask[k, 1:1 + len(s)] = True
     return T.to(device), mask.to(device)
 
