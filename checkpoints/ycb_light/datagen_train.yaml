@@ -6,3 +6,5 @@ seed: 1000            # test split uses 2000: disjoint seeds
 workers: 2
 scene:
   objects_per_scene: [4, 10]
+render:
+  msaa: 4            # as the shipped model's data was rendered (the default is now 0: faster)

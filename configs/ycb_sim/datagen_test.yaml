@@ -6,3 +6,5 @@ seed: 2000
 workers: 2
 scene:
   objects_per_scene: [6, 10]
+render:
+  msaa: 4            # as the shipped model's data was rendered (the default is now 0: faster)
