@@ -10,27 +10,11 @@ bank, candidate residuals, pose aggregation), median over repeats after a warm-u
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import torch
+from timing import timed
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def _timed(fn, device, repeats: int) -> tuple[float, object]:
-    out = fn()                                   # warm-up
-    times = []
-    for _ in range(repeats):
-        _sync(device)
-        t0 = time.perf_counter()
-        out = fn()
-        _sync(device)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3, out
 
 
 def _inputs(B: int, N: int, M: int, K: int, dtype, device, seed: int = 0):
@@ -100,16 +84,16 @@ def main(argv: list[str] | None = None) -> int:
         for M in args.n_model:
             x = _inputs(B, args.n_scene, M, K, dtype, device)
             with torch.no_grad():
-                total, _ = _timed(lambda: doe.estimate_pose(**x, residual_backend=args.backend),
+                total, _ = timed(lambda: doe.estimate_pose(**x, residual_backend=args.backend),
                                   device, args.repeats)
-                t_kp, kps = _timed(lambda: doe.aggregate_keypoints(
+                t_kp, kps = timed(lambda: doe.aggregate_keypoints(
                     x["points"], x["offsets"], x["conf"]), device, args.repeats)
-                t_bank, (Rc, tc) = _timed(lambda: doe.solver_bank(x["model_kps"], kps),
+                t_bank, (Rc, tc) = timed(lambda: doe.solver_bank(x["model_kps"], kps),
                                           device, args.repeats)
-                t_res, res = _timed(lambda: doe.candidate_residuals(
+                t_res, res = timed(lambda: doe.candidate_residuals(
                     Rc, tc, x["model_points"], x["points"], backend=args.backend), device,
                     args.repeats)
-                t_agg, _ = _timed(lambda: doe.aggregate_poses(Rc, tc, res, doe.DEFAULT_TEMPERATURE),
+                t_agg, _ = timed(lambda: doe.aggregate_poses(Rc, tc, res, doe.DEFAULT_TEMPERATURE),
                                   device, args.repeats)
             line = (f"{B:>3} {M:>5} | {total:>9.1f} {total / B:>8.2f} | {t_kp:>7.2f} "
                     f"{t_bank:>7.2f} {t_res:>8.1f} {t_agg:>7.2f}")
@@ -119,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
                 def fwd_bwd():
                     est = doe.estimate_pose(**{**x, "offsets": off}, residual_backend=args.backend)
                     (est.R.sum() + est.t.sum()).backward()
-                t_fb, _ = _timed(fwd_bwd, device, args.repeats)
+                t_fb, _ = timed(fwd_bwd, device, args.repeats)
                 line += f" | {t_fb / B:>14.2f}"
             print(line, flush=True)
     return 0

@@ -25,30 +25,14 @@ milliseconds per object.  Target: network + DOE + refiner <= 30 ms per object on
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import numpy as np
 import torch
+from timing import timed
 
 TARGET_MS = 30.0
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def _timed(fn, device, repeats: int) -> tuple[float, object]:
-    out = fn()                                    # warm-up
-    times = []
-    for _ in range(repeats):
-        _sync(device)
-        t0 = time.perf_counter()
-        out = fn()
-        _sync(device)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3, out
 
 
 def _box_surface(n: int, half, rng: np.random.Generator) -> np.ndarray:
@@ -159,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     n_refine = est.refiner.cfg.iterations if s.refine_iterations is None else s.refine_iterations
     rng = np.random.default_rng(0)
     rgb, depth, mask, K = _frame(rng)
-    crop_ms, crop = _timed(lambda: crop_and_sample(rgb, depth, mask, K, cfg,
+    crop_ms, crop = timed(lambda: crop_and_sample(rgb, depth, mask, K, cfg,
                                                    np.random.default_rng(0)), device,
                            args.repeats)
     M = est.model_points(torch.tensor(est.obj_ids[:1])).shape[1]
@@ -184,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         idx = est.head_index(obj)
         kps, mp = est.keypoints(obj), est.model_points(obj)
         with torch.no_grad():
-            net_ms, out = _timed(lambda: est.model(batch["rgb"], batch["points"],
+            net_ms, out = timed(lambda: est.model(batch["rgb"], batch["points"],
                                                    batch["choose"], idx), device, args.repeats)
 
             def doe():
@@ -194,16 +178,16 @@ def main(argv: list[str] | None = None) -> int:
                                      method=s.method, n_residual_points=s.n_residual_points,
                                      n_model_points=s.n_model_points, generator=g)
 
-            doe_ms, pose = _timed(doe, device, args.repeats)
-            ref_ms, (R, t) = _timed(lambda: refine(est.refiner, batch["points"],
+            doe_ms, pose = timed(doe, device, args.repeats)
+            ref_ms, (R, t) = timed(lambda: refine(est.refiner, batch["points"],
                                                    out["embedding"], pose.R, pose.t, idx,
                                                    n_refine), device, args.repeats)
-            icp_ms, (_, _, info) = _timed(lambda: icp(
+            icp_ms, (_, _, info) = timed(lambda: icp(
                 R.double(), t.double(), mp, batch["points"], iterations=s.icp_iterations,
                 max_distance=s.icp_max_distance, min_distance=s.icp_min_distance,
                 trim=s.icp_trim), device, args.repeats)
-            score_ms, _ = _timed(lambda: est.score(batch, pose), device, args.repeats)
-            full_ms, _ = _timed(lambda: est.estimate_batch(
+            score_ms, _ = timed(lambda: est.score(batch, pose), device, args.repeats)
+            full_ms, _ = timed(lambda: est.estimate_batch(
                 batch, torch.Generator(device).manual_seed(0)), device, args.repeats)
         parts = net_ms + doe_ms + ref_ms + icp_ms
         per_obj = (net_ms + doe_ms + ref_ms) / B

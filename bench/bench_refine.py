@@ -18,27 +18,11 @@ Milliseconds per call and per object, median over repeats after a warm-up.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import torch
+from timing import timed
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def _timed(fn, device, repeats: int) -> tuple[float, object]:
-    out = fn()                                   # warm-up
-    times = []
-    for _ in range(repeats):
-        _sync(device)
-        t0 = time.perf_counter()
-        out = fn()
-        _sync(device)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3, out
 
 
 def _box_surface(n: int, g: torch.Generator, half: torch.Tensor):
@@ -126,13 +110,13 @@ def main(argv: list[str] | None = None) -> int:
                 obj = torch.arange(B, device=device) % cfg.n_objects
                 refiner.eval()
                 with torch.no_grad():
-                    t_ref, _ = _timed(lambda: refine(refiner, x["scene"], emb, x["R0"], x["t0"],
+                    t_ref, _ = timed(lambda: refine(refiner, x["scene"], emb, x["R0"], x["t0"],
                                                      obj, args.refine_iterations),
                                       device, args.repeats)
                 batch = {"points": x["scene"], "R": x["R"], "t": x["t"],
                          "model_points": x["model"], "obj_index": obj,
                          "symmetric": torch.zeros(B, dtype=torch.bool, device=device)}
-                t_train, _ = _timed(lambda: train_refiner_step(refiner, opt, batch, x["R0"],
+                t_train, _ = timed(lambda: train_refiner_step(refiner, opt, batch, x["R0"],
                                                                x["t0"], emb, cfg),
                                     device, args.repeats)
                 print(f"{preset:>12} {B:>3} | {t_ref:>9.2f} {t_ref / B:>7.2f} | "
@@ -147,14 +131,14 @@ def main(argv: list[str] | None = None) -> int:
             for M in args.n_model:
                 x = _inputs(B, args.n_scene, M, torch.float32, device)
                 before = float(add(x["R0"], x["t0"], x["R"], x["t"], x["model"]).mean()) * 1e3
-                t_n, normals = _timed(lambda: estimate_normals(x["scene"]), device, args.repeats)
+                t_n, normals = timed(lambda: estimate_normals(x["scene"]), device, args.repeats)
                 modes = [("point", dict(iterations=args.icp_iterations)),
                          ("plane", dict(iterations=args.icp_iterations, normals=normals))]
                 if args.coarse_points:
                     modes.insert(1, ("coarse", dict(iterations=args.coarse_iterations,
                                                     coarse_points=args.coarse_points)))
                 for mode, kw in modes:
-                    t_icp, (R, t, info) = _timed(
+                    t_icp, (R, t, info) = timed(
                         lambda: icp(x["R0"], x["t0"], x["model"], x["scene"], **kw),
                         device, args.repeats)
                     after = float(add(R, t, x["R"], x["t"], x["model"]).mean()) * 1e3
