@@ -27,6 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from sim.atomic import atomic_write_bytes  # noqa: F401  (re-exported: bop.atomic_write_bytes)
 from sim.errors import UserError
 
 DEPTH_SCALE = 0.1  # BOP depth_scale: PNG value * 0.1 = mm (0.1 mm steps, up to 6.5 m)
@@ -37,15 +38,6 @@ class BOPFormatError(UserError):
 
 
 # --------------------------------------------------------------------------- small helpers
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary sibling and an atomic rename."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
-
-
 def save_json(path: Path, obj) -> None:
     """BOP-style JSON (sorted int keys, compact lists), written atomically."""
     atomic_write_bytes(Path(path), (json.dumps(_jsonable(obj), indent=1) + "\n").encode())

@@ -21,12 +21,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from sim.atomic import atomic_path, atomic_write_bytes
 
 ADDS_BINS_MM = (0.0, 5.0, 10.0, 20.0, 40.0, 80.0, float("inf"))
 
@@ -183,20 +183,8 @@ def format_report(rep: dict) -> str:
 
 # ----------------------------------------------------------------------- outputs
 
-def _atomic(path: Path, suffix: str):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}-", suffix=suffix)
-    os.close(fd)
-    return Path(tmp)
-
-
 def write_json(rep: dict, path: Path) -> None:
-    tmp = _atomic(path, ".json")
-    try:
-        tmp.write_text(json.dumps(rep, indent=2))
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    atomic_write_bytes(path, json.dumps(rep, indent=2).encode())
 
 
 def plot_adds(rep: dict, path: Path) -> Path:
@@ -219,13 +207,11 @@ def plot_adds(rep: dict, path: Path) -> Path:
     ax.set_title(f"{rep['pose_source']} / {rep['robot']}: success "
                  f"{rep['grasp_success_rate']:.2f}, cleared {rep['percent_cleared']:.0f} %")
     fig.tight_layout()
-    tmp = _atomic(path, ".png")
     try:
-        fig.savefig(tmp)
-        os.replace(tmp, path)
+        with atomic_path(path, ".png") as tmp:
+            fig.savefig(tmp)
     finally:
         plt.close(fig)
-        tmp.unlink(missing_ok=True)
     return path
 
 
@@ -240,15 +226,11 @@ def write_video(frames: list[np.ndarray], path: Path, fps: float = 10.0) -> Path
         out = path
     except ImportError:
         out = path.with_suffix(".gif")
-    tmp = _atomic(out, out.suffix)
-    try:
+    with atomic_path(out) as tmp:
         if out.suffix == ".gif":
             imageio.mimsave(tmp, frames, duration=1000.0 / fps, loop=0)
         else:
             imageio.mimsave(tmp, frames, fps=fps)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
     return out
 
 

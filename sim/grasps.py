@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -38,6 +36,7 @@ import numpy as np
 import pybullet
 import pybullet_data
 
+from sim.atomic import atomic_path
 from sim.bullet import Bullet, PhysicsConfig
 from sim.config import ConfigError, to_dict
 from sim.gripper import MAX_WIDTH, GripperGeometry, points_in_boxes
@@ -520,17 +519,9 @@ def grasp_cache_path(spec: ObjectSpec, cache_dir: Path | None = None,
 
 def save_grasp_set(grasps: GraspSet, path: Path) -> None:
     """Write ``grasps`` to ``path`` (.npz) through a temporary file and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}-", suffix=".npz")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, T_obj_grasp=grasps.T_obj_grasp, widths=grasps.widths,
-                     scores=grasps.scores, stats=json.dumps(grasps.stats))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path, ".npz") as tmp:
+        np.savez(tmp, T_obj_grasp=grasps.T_obj_grasp, widths=grasps.widths,
+                 scores=grasps.scores, stats=json.dumps(grasps.stats))
 
 
 def load_grasp_set(path: Path) -> GraspSet:
@@ -626,13 +617,9 @@ def draw_grasps(mesh, grasps, out_png: str | Path, widths: np.ndarray | None = N
     ax.set_box_aspect((1, 1, 1))
     ax.set_title(title or f"{len(grasps)} grasps")
     out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out_png.parent, prefix=f".{out_png.stem}-", suffix=".png")
-    os.close(fd)
     try:
-        fig.savefig(tmp)
-        os.replace(tmp, out_png)
+        with atomic_path(out_png, ".png") as tmp:
+            fig.savefig(tmp)
     finally:
         plt.close(fig)
-        Path(tmp).unlink(missing_ok=True)
     return out_png

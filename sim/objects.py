@@ -21,7 +21,6 @@ a decomposition get one from ``pybullet.vhacd``; both are cached under
 """
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import logging
@@ -35,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.atomic import atomic_write_bytes
 from sim.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -444,18 +444,7 @@ def _write_parts_obj(path: Path, parts) -> None:
 
 def write_text_atomic(path: Path, text: str) -> None:
     """Write ``text`` to a temporary file beside ``path``, then rename it into place."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    atomic_write_bytes(path, text.encode())
 
 
 def _run_vhacd(src: Path, dst: Path, log_path: Path, resolution: int) -> None:

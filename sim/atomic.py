@@ -1,0 +1,36 @@
+"""Atomic file writes: the one place that writes to a temporary sibling and renames it.
+
+A reader never sees a half-written file, and an interrupted or failed write leaves only the
+previous version (or nothing). Used for data set files, caches, checkpoints, plots and reports.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from pathlib import Path
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path, suffix: str | None = None):
+    """Yield a temporary path beside ``path`` (same extension, so writers that infer the format
+    from it work); rename it to ``path`` (mode 0644) when the block succeeds, delete it when not.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}-",
+                               suffix=suffix if suffix is not None else (path.suffix or ".tmp"))
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        yield tmp
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
