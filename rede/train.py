@@ -65,6 +65,24 @@ AMP_DTYPES = ("bf16", "fp16")
 DIST_BACKENDS = ("auto", "gloo", "nccl")
 
 
+def check_training_options(cfg) -> None:
+    """The checks every training stage's config shares (estimator and refiner): schedule,
+    positive counts, validation fraction (None allowed), learning rate, workers and device."""
+    if cfg.lr_schedule not in LR_SCHEDULES:
+        raise ConfigError(f"lr_schedule must be one of {LR_SCHEDULES}, got {cfg.lr_schedule!r}")
+    for name in ("epochs", "batch_size", "log_every", "val_max_samples", "lr_step_epochs"):
+        if getattr(cfg, name) < 1:
+            raise ConfigError(f"{name} must be >= 1, got {getattr(cfg, name)}")
+    if cfg.val_fraction is not None and not 0.0 <= cfg.val_fraction < 1.0:
+        raise ConfigError(f"val_fraction must be in [0, 1), got {cfg.val_fraction}")
+    if not cfg.lr > 0:
+        raise ConfigError("lr must be > 0")
+    if cfg.num_workers < 0:
+        raise ConfigError("num_workers must be >= 0")
+    if cfg.device not in ("auto", "cpu", "cuda") and not cfg.device.startswith("cuda:"):
+        raise ConfigError(f"device must be auto, cpu or cuda[:N], got {cfg.device!r}")
+
+
 def _section(module: str, name: str):
     """The config class ``module.name``, imported on demand.
 
@@ -128,20 +146,13 @@ class TrainOptions:
         "help": "under torchrun on CUDA, BatchNorm statistics over the global batch"})
 
     def __post_init__(self):
-        if self.lr_schedule not in LR_SCHEDULES:
-            raise ConfigError(f"lr_schedule must be one of {LR_SCHEDULES}, "
-                              f"got {self.lr_schedule!r}")
-        for name in ("epochs", "batch_size", "log_every", "val_max_samples", "lr_step_epochs"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise ConfigError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
-        if not self.lr > 0 or not self.temperature > 0:
-            raise ConfigError("lr and temperature must be > 0")
-        if self.num_workers < 0 or self.pose_loss_start_epoch < 0:
-            raise ConfigError("num_workers and pose_loss_start_epoch must be >= 0")
-        if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
-            raise ConfigError(f"device must be auto, cpu or cuda[:N], got {self.device!r}")
+        if self.val_fraction is None:
+            raise ConfigError("val_fraction must be a number in [0, 1), got None")
+        check_training_options(self)
+        if not self.temperature > 0:
+            raise ConfigError("temperature must be > 0")
+        if self.pose_loss_start_epoch < 0:
+            raise ConfigError("pose_loss_start_epoch must be >= 0")
         if self.amp_dtype not in AMP_DTYPES:
             raise ConfigError(f"amp_dtype must be one of {AMP_DTYPES}, got {self.amp_dtype!r}")
         if self.dist_backend not in DIST_BACKENDS:

@@ -50,7 +50,7 @@ from pathlib import Path
 from typing import Callable, Optional
 
 from rede.train import LR_SCHEDULES, RunLog, _factory, _section, check_resume_config, \
-    epoch_seed, learning_rate, resolve_device
+    check_training_options, epoch_seed, learning_rate, resolve_device
 from sim.config import ConfigError, add_config_arguments, build_config, from_dict, to_dict
 from sim.errors import UserError
 
@@ -103,22 +103,11 @@ class RefinerTrainOptions:
         "help": "also write TensorBoard events (when tensorboard is installed)"})
 
     def __post_init__(self):
-        if self.lr_schedule not in LR_SCHEDULES:
-            raise ConfigError(f"lr_schedule must be one of {LR_SCHEDULES}, "
-                              f"got {self.lr_schedule!r}")
-        for name in ("epochs", "batch_size", "log_every", "val_max_samples", "lr_step_epochs"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.val_fraction is not None and not 0.0 <= self.val_fraction < 1.0:
-            raise ConfigError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        check_training_options(self)
         if not 0.0 <= self.perturb_fraction <= 1.0:
             raise ConfigError(f"perturb_fraction must be in [0, 1], got {self.perturb_fraction}")
         if self.perturb_rot_deg < 0 or self.perturb_trans_m < 0:
             raise ConfigError("perturb_rot_deg and perturb_trans_m must be >= 0")
-        if not self.lr > 0 or self.num_workers < 0:
-            raise ConfigError("lr must be > 0 and num_workers >= 0")
-        if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
-            raise ConfigError(f"device must be auto, cpu or cuda[:N], got {self.device!r}")
 
 
 @dataclass
