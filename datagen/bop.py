@@ -32,6 +32,15 @@ from sim.errors import UserError
 
 DEPTH_SCALE = 0.1  # BOP depth_scale: PNG value * 0.1 = mm (0.1 mm steps, up to 6.5 m)
 
+# PNG encoder settings, picked by timing cv2.imencode on generated frames (lossless either way):
+# a 0/255 mask has long runs and nothing for a row filter to predict, so no filter + run-length
+# zlib is 4x faster than OpenCV's default (0.6 vs 2.5 ms) and smaller; a depth map is smooth along
+# rows, so the SUB filter + run-length zlib halves the time (8 vs 19 ms) at a slightly smaller size.
+_PNG_MASK = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE,
+             cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+_PNG_DEPTH = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,
+              cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+
 
 class BOPFormatError(UserError):
     """A BOP file is missing or malformed; the message names it."""
@@ -407,7 +416,7 @@ class SceneWriter:
             cv2.imwrite(str(self.tmp / "rgb" / f"{stem}.png"), bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
         d = np.nan_to_num(np.asarray(depth, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
         d_png = np.clip(np.round(d * 1000.0 / self.depth_scale), 0, 65535).astype(np.uint16)
-        cv2.imwrite(str(self.tmp / "depth" / f"{stem}.png"), d_png, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        cv2.imwrite(str(self.tmp / "depth" / f"{stem}.png"), d_png, _PNG_DEPTH)
         valid = d_png > 0
         cam = {"cam_K": np.asarray(K, float).reshape(-1).tolist(), "depth_scale": self.depth_scale}
         if T_cam_world is not None:
@@ -418,9 +427,10 @@ class SceneWriter:
         gts, infos = [], []
         for gt_id in range(n):
             m_all, m_vis = np.asarray(amodal[gt_id], bool), np.asarray(visib[gt_id], bool)
-            png = [cv2.IMWRITE_PNG_COMPRESSION, 1]
-            cv2.imwrite(str(self.tmp / "mask" / f"{stem}_{gt_id:06d}.png"), m_all.view(np.uint8) * 255, png)
-            cv2.imwrite(str(self.tmp / "mask_visib" / f"{stem}_{gt_id:06d}.png"), m_vis.view(np.uint8) * 255, png)
+            cv2.imwrite(str(self.tmp / "mask" / f"{stem}_{gt_id:06d}.png"), m_all.view(np.uint8) * 255,
+                        _PNG_MASK)
+            cv2.imwrite(str(self.tmp / "mask_visib" / f"{stem}_{gt_id:06d}.png"), m_vis.view(np.uint8) * 255,
+                        _PNG_MASK)
             px_all, px_vis = int(np.count_nonzero(m_all)), int(np.count_nonzero(m_vis))
             gts.append({**pose_to_bop(T_cam_models[gt_id]), "obj_id": int(obj_ids[gt_id])})
             infos.append({"bbox_obj": mask_bbox(m_all), "bbox_visib": mask_bbox(m_vis),
