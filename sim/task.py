@@ -56,6 +56,10 @@ class PickConfig:
         "help": "clearance, m, the hand boxes keep from observed scene points"})
     floor_clearance: float = field(default=0.002, metadata={
         "help": "clearance, m, the hand boxes keep above the tray floor"})
+    floor_band: float = field(default=0.006, metadata={
+        "help": "observed points less than this (m) above the tray floor are taken for the floor "
+                "(its depth noise included) and left out of the collision check: the hand's "
+                "floor_clearance already keeps it off the floor"})
     cloud_voxel: float = field(default=0.004, metadata={
         "help": "voxel size, m, the observed point cloud is thinned to for collision checks"})
     mask_dilation_px: int = field(default=2, metadata={
@@ -82,7 +86,7 @@ class PickConfig:
         if not 0 < self.max_approach_angle_deg <= 180:
             raise ConfigError(f"max_approach_angle_deg must be in (0, 180], got "
                               f"{self.max_approach_angle_deg!r}")
-        for name in ("pregrasp_distance", "lift_height", "close_force", "cloud_voxel",
+        for name in ("pregrasp_distance", "lift_height", "close_force", "cloud_voxel", "floor_band",
                      "approach_tolerance", "settle_seconds"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)!r}")
@@ -418,7 +422,9 @@ class PickTask:
         docstring); the arm (``robot`` with ``solve``) must reach the grasp, its pre-grasp and
         its lift."""
         cfg = self.cfg
-        cloud = np.concatenate([np.asarray(cloud, float).reshape(-1, 3), self.tray_points])
+        cloud = np.asarray(cloud, float).reshape(-1, 3)
+        cloud = np.concatenate([cloud[cloud[:, 2] > self.support.surface_z + cfg.floor_band],
+                                self.tray_points])
         T = np.asarray(T_world_grasps, float).reshape(-1, 4, 4)
         W = np.broadcast_to(np.asarray(MAX_WIDTH if widths is None else widths, float), (len(T),))
         counts = {"candidates": int(len(T))}

@@ -90,6 +90,23 @@ def test_a_pose_five_centimetres_off_fails(env):
     assert oid in info["true_poses"]                               # still in the tray
 
 
+def test_noisy_floor_points_do_not_block_a_low_grasp(env):
+    """Observed points on the tray floor (with depth noise) are not obstacles: the hand's floor
+    clearance already keeps it off the floor; an object's points just above the band are."""
+    env.reset(seed=0)
+    task = env.task
+    floor = task.support.surface_z
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])                      # straight down, closing along x
+    T[:3, 3] = (0.0, 0.0, floor + 0.003 + task.gripper.finger_z[1])   # fingertips 3 mm up
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-0.1, 0.1, (4000, 2))
+    noisy_floor = np.column_stack([xy, floor + rng.uniform(-0.004, 0.004, len(xy))])
+    assert task.plan(T[None], np.ones(1), noisy_floor).T_world_grasp is not None
+    beside_finger = np.array([[0.08 / 2 + 0.01, 0.0, floor + 0.02]])  # an object at the finger
+    assert task.plan(T[None], np.ones(1), np.vstack([noisy_floor, beside_finger])).T_world_grasp is None
+
+
 def test_bad_actions_fail_cleanly(env):
     obs, info = env.reset(seed=1)
     oid = int(obs["ids"][0])
