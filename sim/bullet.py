@@ -54,6 +54,12 @@ class PhysicsConfig:
 
 # ---------------------------------------------------------------- pose helpers (pure)
 
+def connect(gui: bool = False) -> BulletClient:
+    """A new PyBullet client (DIRECT, or GUI), without the "argv[0]=" line PyBullet prints."""
+    with quiet_fds(1):
+        return BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
+
+
 def pose_to_matrix(pos, quat_xyzw) -> np.ndarray:
     """Position (3,) and quaternion (4,) x-y-z-w -> (4, 4) float64 rigid transform."""
     T = np.eye(4)
@@ -145,8 +151,7 @@ class Bullet:
     def __init__(self, physics: PhysicsConfig | None = None, gui: bool = False):
         self.physics = physics or PhysicsConfig()
         self.gui = gui
-        with quiet_fds(1):  # PyBullet prints "argv[0]=" on connect
-            self.client = BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
+        self.client = connect(gui)
         self._tmp = tempfile.TemporaryDirectory(prefix="rede_bullet_")
         self._hull_files: dict[tuple, Path] = {}
         self._T_body_mesh: dict[int, np.ndarray] = {}

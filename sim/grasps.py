@@ -125,10 +125,10 @@ def cast_rays(mesh, origins: np.ndarray, directions: np.ndarray, max_distance: f
     BVH ray test on a static concave mesh in a private client (trimesh's ray module would
     need rtree or embree).
     """
-    from pybullet_utils.bullet_client import BulletClient
+    from sim.bullet import connect
     origins = np.asarray(origins, float).reshape(-1, 3)
     directions = np.asarray(directions, float).reshape(-1, 3)
-    c = BulletClient(connection_mode=pybullet.DIRECT)
+    c = connect()
     try:
         shape = c.createCollisionShape(pybullet.GEOM_MESH, vertices=np.asarray(mesh.vertices).tolist(),
                                        indices=np.asarray(mesh.faces).ravel().tolist(),

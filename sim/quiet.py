@@ -24,10 +24,18 @@ def quiet_fds(*fds: int):
             os.dup2(devnull, fd)
         yield
     finally:
+        _flush_c_stdio()     # C stdio buffers a redirected stdout: flush it while it is /dev/null
         for fd, copy in saved:
             os.dup2(copy, fd)
             os.close(copy)
         os.close(devnull)
+
+
+def _flush_c_stdio() -> None:
+    """``fflush(NULL)``: write out what native code left in C's stdio buffers."""
+    with contextlib.suppress(Exception):
+        import ctypes
+        ctypes.CDLL(None).fflush(None)
 
 
 def import_pybullet():

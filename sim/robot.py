@@ -25,7 +25,7 @@ import numpy as np
 import pybullet
 from scipy.spatial.transform import Rotation, Slerp
 
-from sim.bullet import invert_rigid, matrix_to_pose, pose_to_matrix
+from sim.bullet import connect, invert_rigid, matrix_to_pose, pose_to_matrix
 from sim.gripper import (MAX_WIDTH, PANDA_DIR, PandaFingers, flip_fingers, floating_hand_urdf,
                          hand_T_tcp)
 
@@ -95,8 +95,7 @@ class PandaKinematics:
 
     def __init__(self, rest_pose: tuple[float, ...] = PANDA_READY, damping: float = 0.01,
                  null_gain: float = 0.05):
-        from pybullet_utils.bullet_client import BulletClient
-        self.client = c = BulletClient(connection_mode=pybullet.DIRECT)
+        self.client = c = connect()
         self.body = c.loadURDF(str(PANDA_DIR / "panda.urdf"), useFixedBase=True)
         infos = [c.getJointInfo(self.body, j) for j in range(c.getNumJoints(self.body))]
         self.joints = [i[0] for i in infos if i[2] == pybullet.JOINT_REVOLUTE]
