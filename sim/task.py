@@ -72,7 +72,7 @@ class PickConfig:
     open_margin: float = field(default=0.03, metadata={
         "help": "the fingers open to the grasp's width plus this, m (capped at the full "
                 "opening); a grasp without a known width opens fully"})
-    approach_variants: int = field(default=24, metadata={
+    approach_variants: int = field(default=48, metadata={
         "help": "each verified grasp also counts turned about its closing axis to this many "
                 "evenly spaced approaches (same contacts), those clear of the object (0: off)"})
     variant_score: float = field(default=0.9, metadata={
