@@ -78,6 +78,8 @@ class DemoConfig:
     overlays: int = field(default=4, metadata={"help": "test frames drawn with pose overlays"})
     episodes: int = field(default=3, metadata={"help": "grasp episodes per pose source"})
     objects_per_episode: int = field(default=4, metadata={"help": "objects per grasp pile"})
+    grasp_icp: bool = field(default=True, metadata={
+        "help": "REDE poses for grasping finish with ICP on the observed depth (rede grasp --icp)"})
     grasp_objects: Optional[list[str]] = field(default=None, metadata={
         "help": "objects (names or ids) of the grasp piles (default: all of the model's)"})
     workers: int = field(default=2, metadata={"help": "data generation processes"})
@@ -404,7 +406,8 @@ def grasp_episodes(cfg: DemoConfig, objects: ObjectChoice, names: list[str], ckp
     out_dir.mkdir(parents=True, exist_ok=True)
     try:
         for name in POSE_SOURCES:
-            source = make_pose_source(name, env.objects, ckpt, seed=cfg.seed, device=device)
+            source = make_pose_source(name, env.objects, ckpt, seed=cfg.seed, device=device,
+                                      icp=cfg.grasp_icp)
             episodes, picks = [], []
             for k in range(cfg.episodes):
                 record = name == "rede" and k == 0

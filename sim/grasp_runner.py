@@ -63,6 +63,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--video-episodes", type=int, default=1,
                         help="episodes recorded in the video (default: 1)")
     parser.add_argument("--device", default="cpu", help="torch device of the rede source")
+    parser.add_argument("--icp", action="store_true",
+                        help="rede source: finish each pose with ICP on the observed depth")
     parser.add_argument("--quiet", action="store_true", help="no per-pick lines")
 
 
@@ -272,7 +274,8 @@ def run(args: argparse.Namespace) -> int:
     env = PickClutterEnv(cfg, render_mode="rgb_array" if args.video else None)
     try:
         source = make_pose_source(args.pose_source, env.objects, args.ckpt, args.noise_translation,
-                                  args.noise_rotation, args.seed, args.model_frame, args.device)
+                                  args.noise_rotation, args.seed, args.model_frame, args.device,
+                                  args.icp)
         log = None if args.quiet else print
         episodes, picks, frames = [], [], []
         for k in range(args.episodes):

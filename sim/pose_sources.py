@@ -119,9 +119,10 @@ class RedePoseSource:
     in: "mesh" (datagen's default) or "ycbv" (then ``objects`` must give ``T_to_ycbv``)."""
     name, kind = "rede", "pose"
 
-    def __init__(self, ckpt, objects=None, model_frame: str = "mesh", device: str = "cpu"):
+    def __init__(self, ckpt, objects=None, model_frame: str = "mesh", device: str = "cpu",
+                 icp: bool = False):
         from rede.api import PoseEstimator           # lazily: the env never needs rede
-        self.estimator = PoseEstimator.from_checkpoint(ckpt, device=device)
+        self.estimator = PoseEstimator.from_checkpoint(ckpt, device=device, icp=icp)
         if model_frame not in ("mesh", "ycbv"):
             raise PoseSourceError(f"model_frame must be 'mesh' or 'ycbv', got {model_frame!r}")
         self.T_model_mesh: dict[int, np.ndarray] = {}
@@ -235,8 +236,9 @@ def choose_target(estimates: dict[int, tuple[np.ndarray, float]], obs: dict,
 
 def make_pose_source(name: str, objects=None, ckpt=None, translation: float = 0.01,
                      rotation_deg: float = 5.0, seed: int = 0, model_frame: str = "mesh",
-                     device: str = "cpu") -> PoseSource:
-    """A pose source by name (one of :data:`SOURCES`); ``objects`` the env's ObjectSpecs."""
+                     device: str = "cpu", icp: bool = False) -> PoseSource:
+    """A pose source by name (one of :data:`SOURCES`); ``objects`` the env's ObjectSpecs;
+    ``icp``: the rede source finishes each pose with ICP on the observed depth."""
     if name == "oracle":
         return OraclePoseSource()
     if name == "noisy":
@@ -248,7 +250,7 @@ def make_pose_source(name: str, objects=None, ckpt=None, translation: float = 0.
     if name == "rede":
         if ckpt is None:
             raise PoseSourceError("the rede pose source needs a checkpoint (--ckpt)")
-        return RedePoseSource(ckpt, objects, model_frame, device)
+        return RedePoseSource(ckpt, objects, model_frame, device, icp)
     if name == "centroid":
         return CentroidGraspSource()
     raise PoseSourceError(f"unknown pose source {name!r}; choose one of {', '.join(SOURCES)}")

@@ -129,5 +129,10 @@ def test_rede_source_maps_the_ycbv_frame_back_to_the_mesh_frame(tmp_path):
     R = a[oid][0][:3, :3]
     assert np.allclose(R.T @ R, np.eye(3), atol=1e-5)
     assert np.allclose(b[oid][0], a[oid][0] @ T_m, atol=1e-6)
+    icp_src = make_pose_source("rede", ckpt=ckpt, icp=True)          # rede grasp --icp
+    assert icp_src.estimator.settings.icp and not mesh_src.estimator.settings.icp
+    c = icp_src.estimate(obs, {})
+    assert list(c) == [oid] and not np.allclose(c[oid][0], a[oid][0], atol=1e-4)  # ICP moved it
+    assert np.allclose(c[oid][0][:3, :3].T @ c[oid][0][:3, :3], np.eye(3), atol=1e-5)
     with pytest.raises(PoseSourceError, match="T_g16k_to_ycbv"):
         RedePoseSource(ckpt, [ObjectSpec("y", oid, tmp_path, tmp_path)], model_frame="ycbv")
