@@ -33,8 +33,9 @@ def _to_torch(*arrays):
     ref = next((a for a in arrays if isinstance(a, torch.Tensor)), None)
     dtype = ref.dtype if ref is not None and ref.is_floating_point() else torch.float64
     device = ref.device if ref is not None else torch.device("cpu")
-    return [torch.as_tensor(np.asarray(a) if not isinstance(a, torch.Tensor) else a,
-                            dtype=dtype, device=device) for a in arrays], as_numpy
+    return [a.to(dtype=dtype, device=device) if isinstance(a, torch.Tensor)
+            else torch.from_numpy(np.array(a, dtype=np.float64)).to(dtype=dtype, device=device)
+            for a in arrays], as_numpy   # np.array copies: read-only arrays are fine
 
 
 def _out(x: torch.Tensor, as_numpy: bool, batched: bool):
