@@ -1,9 +1,9 @@
-# The shipped YCB model (CPU, about an hour on 2 cores; run with --threads 1): the light network on 256-point, 96 px crops.
+# The shipped YCB model (CPU, about 75 min on 2 cores; run with --threads 1): the light network on 256-point, 96 px crops.
 #   rede train --data data/ycb_sim --split train --out runs/ycb_sim --config configs/ycb_sim/train.yaml
 # Top-level keys are TrainConfig fields (also command-line flags, which override them);
 # the loss / network / data sections are rede.loss.LossConfig, rede.network.NetworkConfig
 # and rede.data.DataConfig.
-epochs: 12
+epochs: 24
 batch_size: 16
 lr: 0.001
 weight_decay: 0.0
