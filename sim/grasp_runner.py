@@ -86,7 +86,9 @@ def run_episode(env, source, seed: int, policy: str = "score", log=None) -> tupl
         def feasible(i: int) -> bool:
             T, s = estimates[i]
             return base.plan(make_action(i, T, s, source.kind)).T_world_grasp is not None
-        target = choose_target(estimates, obs, policy, feasible)
+        # an object whose pick just failed is tried again only when no other one is feasible
+        failed = [p["obj_id"] for p in picks[-1:] if not p["success"] and p["object"]]
+        target = choose_target(estimates, obs, policy, feasible, avoid=failed)
         if target is None:
             action = make_action(0, np.eye(4), 0.0)
         else:

@@ -212,11 +212,12 @@ def make_action(obj_id: int, T: np.ndarray, score: float = 1.0, kind: str = "pos
 
 
 def choose_target(estimates: dict[int, tuple[np.ndarray, float]], obs: dict,
-                  policy: str = "score", feasible: Callable[[int], bool] | None = None
-                  ) -> int | None:
+                  policy: str = "score", feasible: Callable[[int], bool] | None = None,
+                  avoid=()) -> int | None:
     """The obj_id to act on: by ``policy`` "score" (highest score, ties: topmost) or
     "topmost" (highest in the world), the first that ``feasible`` accepts (when given; the
-    best overall when none is).  None without estimates."""
+    best overall when none is).  The obj_ids in ``avoid`` (say, the one whose pick just
+    failed) come last, so another object is tried first.  None without estimates."""
     if policy not in POLICIES:
         raise PoseSourceError(f"target policy must be one of {POLICIES}, got {policy!r}")
     if not estimates:
@@ -227,6 +228,8 @@ def choose_target(estimates: dict[int, tuple[np.ndarray, float]], obs: dict,
         order = sorted(estimates, key=lambda i: (-round(estimates[i][1], 3), -height[i]))
     else:
         order = sorted(estimates, key=lambda i: -height[i])
+    avoid = set(avoid)
+    order = [i for i in order if i not in avoid] + [i for i in order if i in avoid]
     if feasible is not None:
         for i in order:
             if feasible(i):

@@ -92,6 +92,8 @@ def test_choose_target_by_score_then_height_and_feasibility():
     assert choose_target(est, obs, "topmost") == 3
     assert choose_target(est, obs, "score", feasible=lambda i: i == 1) == 1
     assert choose_target(est, obs, "score", feasible=lambda i: False) == 3
+    assert choose_target(est, obs, "score", avoid=[3]) == 2      # the one that just failed: last
+    assert choose_target(est, obs, "score", feasible=lambda i: i == 3, avoid=[3]) == 3  # unless alone
     assert choose_target({}, obs) is None
     with pytest.raises(PoseSourceError):
         choose_target(est, obs, "random")
