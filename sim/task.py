@@ -52,8 +52,10 @@ class PickConfig:
     lift_height: float = field(default=0.2, metadata={"help": "lift after closing, m"})
     hold_seconds: float = field(default=1.0, metadata={"help": "hold after the lift, s"})
     close_force: float = field(default=40.0, metadata={"help": "finger closing force, N"})
-    collision_margin: float = field(default=0.003, metadata={
-        "help": "clearance, m, the hand boxes keep from observed scene points"})
+    collision_margin: float = field(default=0.0, metadata={
+        "help": "clearance, m, the hand boxes keep from observed scene points (0 suits the "
+                "env's exact depth; 3 mm kept more objects in the tray for the same success "
+                "rate; raise it with depth_noise)"})
     floor_clearance: float = field(default=0.002, metadata={
         "help": "clearance, m, the hand boxes keep above the tray floor"})
     floor_band: float = field(default=0.006, metadata={
