@@ -88,15 +88,7 @@ class NetworkConfig:
 
     def resolved(self) -> "NetworkConfig":
         """A copy with every ``None`` field filled from :data:`PRESETS` (and validated)."""
-        if self.preset not in PRESETS:
-            raise ValueError(f"NetworkConfig.preset: unknown preset {self.preset!r}; "
-                             f"known: {sorted(PRESETS)}")
-        values = {k: (tuple(v) if isinstance(v, list) else v)
-                  for k, v in dataclasses.asdict(self).items()}
-        for key, default in PRESETS[self.preset].items():
-            if values[key] is None:
-                values[key] = default
-        cfg = NetworkConfig(**values)
+        cfg = fill_preset(self, PRESETS, ValueError)
         if cfg.n_objects < 1 or cfg.num_keypoints < 1:
             raise ValueError(f"NetworkConfig: n_objects ({cfg.n_objects}) and num_keypoints "
                              f"({cfg.num_keypoints}) must be >= 1")
@@ -235,6 +227,20 @@ class PSPNet18(nn.Module):
         f = self.drop2(self.up2(f, sizes[1]))
         f = self.up3(f, sizes[2])
         return self.out(f)
+
+
+def fill_preset(cfg, presets: dict[str, dict], error: type[Exception] = ValueError):
+    """A copy of the config dataclass ``cfg`` with each ``None`` field taken from
+    ``presets[cfg.preset]`` (lists from YAML become tuples); ``error`` for an unknown preset.
+    Shared by :class:`NetworkConfig` and :class:`rede.refiner.RefinerConfig`."""
+    name = type(cfg).__name__
+    if cfg.preset not in presets:
+        raise error(f"{name}.preset: unknown preset {cfg.preset!r}; known: {sorted(presets)}")
+    values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in dataclasses.asdict(cfg).items()}
+    for key, default in presets[cfg.preset].items():
+        if values[key] is None:
+            values[key] = default
+    return type(cfg)(**values)
 
 
 # --------------------------------------------------------------------------------------------

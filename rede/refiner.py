@@ -31,7 +31,6 @@ estimator, :func:`perturb_poses` makes initial poses from the ground truth.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Optional
@@ -43,7 +42,7 @@ from torch import Tensor, nn
 
 from rede.geometry import inverse_transform_points, nearest_neighbors, safe_norm, \
     transform_points
-from rede.network import PerObjectLinear
+from rede.network import PerObjectLinear, fill_preset
 
 #: Feature sizes of each preset; ``None`` fields of :class:`RefinerConfig` take these.
 #: ``"densefusion"`` is DenseFusion's PoseRefineNet (3/32 -> 64 -> 128, 384 -> 512 -> 1024,
@@ -92,15 +91,7 @@ class RefinerConfig:
 
     def resolved(self) -> "RefinerConfig":
         """A copy with every ``None`` size filled from :data:`PRESETS` (and validated)."""
-        if self.preset not in PRESETS:
-            raise RefinerError(f"RefinerConfig.preset: unknown preset {self.preset!r}; "
-                               f"known: {sorted(PRESETS)}")
-        values = {k: (tuple(v) if isinstance(v, list) else v)
-                  for k, v in dataclasses.asdict(self).items()}
-        for key, default in PRESETS[self.preset].items():
-            if values[key] is None:
-                values[key] = default
-        cfg = RefinerConfig(**values)
+        cfg = fill_preset(self, PRESETS, RefinerError)
         if cfg.iterations < 0 or cfg.n_objects < 1 or cfg.emb_dim < 1:
             raise RefinerError(f"RefinerConfig: iterations ({cfg.iterations}) must be >= 0, "
                                f"n_objects ({cfg.n_objects}) and emb_dim ({cfg.emb_dim}) >= 1")
