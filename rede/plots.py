@@ -7,11 +7,12 @@ stored in the JSON report; the ``plot_*`` functions draw them with matplotlib's 
 """
 from __future__ import annotations
 
-import io
 from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
+
+from sim.atomic import save_figure
 
 #: Occlusion bins (1 - visib_fract) of the occlusion curve.
 OCCLUSION_BINS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
@@ -54,15 +55,8 @@ def occlusion_accuracy(occlusion, correct, bins=OCCLUSION_BINS) -> dict:
 def _save(fig, path: Path) -> Path:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
-    from datagen.bop import atomic_write_bytes
-
     FigureCanvasAgg(fig)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, buf.getvalue())
-    return path
+    return save_figure(fig, path, dpi=110, bbox_inches="tight")
 
 
 def plot_accuracy_curves(curves: Mapping[str, Mapping[str, np.ndarray]], path: Path,

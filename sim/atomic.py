@@ -34,3 +34,17 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically."""
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
+
+
+def save_figure(fig, path: str | Path, close: bool = False, **savefig_kw) -> Path:
+    """Write the matplotlib figure ``fig`` to ``path`` atomically as PNG (``savefig_kw`` go to
+    ``fig.savefig``); ``close``: ``pyplot.close(fig)`` afterwards, also when saving fails."""
+    path = Path(path)
+    try:
+        with atomic_path(path, ".png") as tmp:
+            fig.savefig(tmp, format="png", **savefig_kw)
+    finally:
+        if close:
+            import matplotlib.pyplot as plt
+            plt.close(fig)
+    return path

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.atomic import atomic_path, atomic_write_bytes
+from sim.atomic import atomic_path, atomic_write_bytes, save_figure
 
 ADDS_BINS_MM = (0.0, 5.0, 10.0, 20.0, 40.0, 80.0, float("inf"))
 
@@ -211,12 +211,7 @@ def plot_adds(rep: dict, path: Path) -> Path:
     ax.set_title(f"{rep['pose_source']} / {rep['robot']}: success "
                  f"{rep['grasp_success_rate']:.2f}, cleared {rep['percent_cleared']:.0f} %")
     fig.tight_layout()
-    try:
-        with atomic_path(path, ".png") as tmp:
-            fig.savefig(tmp)
-    finally:
-        plt.close(fig)
-    return path
+    return save_figure(fig, path, close=True)
 
 
 def write_video(frames: list[np.ndarray], path: Path, fps: float = 10.0) -> Path:

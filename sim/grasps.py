@@ -36,7 +36,7 @@ import numpy as np
 import pybullet
 import pybullet_data
 
-from sim.atomic import atomic_path
+from sim.atomic import atomic_path, save_figure
 from sim.bullet import Bullet, PhysicsConfig
 from sim.config import ConfigError, to_dict
 from sim.gripper import MAX_WIDTH, GripperGeometry, points_in_boxes
@@ -616,10 +616,4 @@ def draw_grasps(mesh, grasps, out_png: str | Path, widths: np.ndarray | None = N
     ax.set_zlim(mid[2] - half, mid[2] + half)
     ax.set_box_aspect((1, 1, 1))
     ax.set_title(title or f"{len(grasps)} grasps")
-    out_png = Path(out_png)
-    try:
-        with atomic_path(out_png, ".png") as tmp:
-            fig.savefig(tmp)
-    finally:
-        plt.close(fig)
-    return out_png
+    return save_figure(fig, out_png, close=True)
