@@ -53,15 +53,17 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, help="keep the data set here (default: a temp folder)")
     a = p.parse_args(argv)
 
+    import dataclasses
+
     from datagen.generate import DatagenConfig
     from datagen.runner import resolve_objects, run_datagen
-    from sim.scene import SceneConfig
 
     with tempfile.TemporaryDirectory() as tmp:
         out = a.out or Path(tmp) / "bench"
         cfg = DatagenConfig(objects=str(a.objects), out=out, scenes=a.scenes, views=a.views,
                             workers=a.workers, seed=123, overwrite=True,
-                            scene=SceneConfig(objects_per_scene=tuple(a.objects_per_scene)))
+                            scene=dataclasses.replace(DatagenConfig().scene,
+                                                      objects_per_scene=tuple(a.objects_per_scene)))
         s = run_datagen(cfg, progress=True)
         e2e = s["frames_per_s"]
         objects = resolve_objects(cfg)

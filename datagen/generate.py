@@ -21,7 +21,17 @@ from sim.config import ConfigError
 from sim.noise import DepthNoiseConfig, apply_depth_noise
 from sim.objects import ObjectSpec
 from sim.render import RenderConfig
+from sim.bullet import PhysicsConfig
 from sim.scene import SceneConfig, generate_scene
+
+#: Constraint-solver iterations when settling datagen scenes: 20 instead of the simulator's 50
+#: settles a pile in less than half the CPU time; the poses are whatever physics produced
+#: and the masks are rendered, so nothing else depends on it.  The grasp environment keeps 50.
+DATAGEN_SOLVER_ITERATIONS = 20
+
+
+def _datagen_scene() -> SceneConfig:
+    return SceneConfig(physics=PhysicsConfig(solver_iterations=DATAGEN_SOLVER_ITERATIONS))
 
 
 @dataclass
@@ -50,7 +60,7 @@ class DatagenConfig:
     model_frame: str = field(default="mesh", metadata={
         "help": "frame of written models and poses: mesh (google_16k) or ycbv",
         "choices": list(MODEL_FRAMES)})
-    scene: SceneConfig = field(default_factory=SceneConfig)
+    scene: SceneConfig = field(default_factory=_datagen_scene)
     camera: CameraConfig = field(default_factory=CameraConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     depth_noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)

@@ -80,6 +80,9 @@ class DemoConfig:
     objects_per_episode: int = field(default=4, metadata={"help": "objects per grasp pile"})
     grasp_icp: bool = field(default=True, metadata={
         "help": "REDE poses for grasping finish with ICP on the observed depth (rede grasp --icp)"})
+    grasp_multi_start: bool = field(default=True, metadata={
+        "help": "REDE poses for grasping finish with multi-start ICP and pose verification "
+                "(rede grasp --multi-start; replaces the plain ICP)"})
     grasp_objects: Optional[list[str]] = field(default=None, metadata={
         "help": "objects (names or ids) of the grasp piles (default: all of the model's)"})
     workers: int = field(default=2, metadata={"help": "data generation processes"})
@@ -407,7 +410,7 @@ def grasp_episodes(cfg: DemoConfig, objects: ObjectChoice, names: list[str], ckp
     try:
         for name in POSE_SOURCES:
             source = make_pose_source(name, env.objects, ckpt, seed=cfg.seed, device=device,
-                                      icp=cfg.grasp_icp)
+                                      icp=cfg.grasp_icp, multi_start=cfg.grasp_multi_start)
             episodes, picks = [], []
             for k in range(cfg.episodes):
                 record = name == "rede" and k == 0

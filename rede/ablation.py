@@ -11,7 +11,9 @@ inference path of the API, nothing re-implemented here):
 - "+ refiner": plus the iterative refiner of a ``rede train-refiner`` checkpoint (not
   available, ``null`` in the JSON, for a checkpoint without one);
 - "+ ICP": plus point-to-point ICP on the object's depth points (after the refiner when the
-  checkpoint has one).
+  checkpoint has one);
+- "+ multi-start ICP": instead of that ICP, ICP from 72 start rotations around the pose and
+  the hypothesis that best explains the crop's depth and colour (:mod:`rede.multistart`).
 
 Columns: ADD-S AUC, ADD(-S) AUC (0-10 cm) and ADD-S < 2 cm (percent), per object and mean
 over objects; one table for ground-truth masks and one for noisy masks (a degraded copy,
@@ -38,6 +40,7 @@ class Variant:
     doe_keypoints: bool
     refine: bool
     icp: bool
+    multi_start: bool = False
 
 
 VARIANTS = (
@@ -46,6 +49,7 @@ VARIANTS = (
     Variant("doe", "DOE for keypoints and pose", "DOE kps+pose", "doe", True, False, False),
     Variant("refiner", "+ refiner", "+ refiner", "doe", True, True, False),
     Variant("icp", "+ ICP", "+ ICP", "doe", True, True, True),
+    Variant("multi_start", "+ multi-start ICP", "+ multi ICP", "doe", True, True, True, True),
 )
 #: (summary key, column title)
 METRICS = (("adds_auc", "ADD-S AUC"), ("add_s_auc", "ADD(-S) AUC"),
@@ -89,7 +93,8 @@ def ablation(ckpt: str | Path, data_root: str | Path, split: str | None = None,
                            targets=targets, frames=frames, models=models,
                            doe_keypoints=v.doe_keypoints, temperature=temperature,
                            refine=refine, refine_iterations=refine_iterations, icp=v.icp,
-                           icp_iterations=icp_iterations, max_samples=max_samples,
+                           icp_iterations=icp_iterations, multi_start=v.multi_start,
+                           max_samples=max_samples,
                            batch_size=batch_size, num_workers=num_workers, device=device,
                            seed=seed, progress=progress)
             first = first or rep
@@ -98,7 +103,7 @@ def ablation(ckpt: str | Path, data_root: str | Path, split: str | None = None,
                 "mean": rep["mean"], "objects": rep["objects"], "all": rep["all"],
                 "failed": rep["failed"], "n_samples": rep["settings"]["n_samples"],
                 "stages": [v.estimator] + (["refiner"] if refine else [])
-                + (["icp"] if v.icp else []),
+                + (["multi_start_icp"] if v.multi_start else ["icp"] if v.icp else []),
                 "settings": rep["settings"],
                 "samples": {k: s[k] for k in ("obj_id", "adds", "add_or_adds")}}
         tables[mask] = rows
@@ -119,8 +124,8 @@ def ablation(ckpt: str | Path, data_root: str | Path, split: str | None = None,
 
 # --------------------------------------------------------------------------- text
 def _label(v: Variant, with_refiner: bool) -> str:
-    if v.key == "icp" and not with_refiner:
-        return "+ ICP (no refiner)"
+    if v.key in ("icp", "multi_start") and not with_refiner:
+        return f"{v.label} (no refiner)"
     return v.label
 
 
@@ -187,7 +192,8 @@ def run(args, device: str) -> int:
     clash = [flag for flag, on in (("--estimator", args.estimator != "doe"),
                                    ("--no-doe-keypoints", not args.doe_keypoints),
                                    ("--refine/--no-refine", args.refine is not None),
-                                   ("--icp", args.icp)) if on]
+                                   ("--icp", args.icp),
+                                   ("--multi-start", args.multi_start)) if on]
     if clash:
         raise UserError(f"--ablation evaluates every variant itself; drop {', '.join(clash)}")
     masks = (args.mask,) if args.mask else MASKS

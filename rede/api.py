@@ -98,6 +98,9 @@ class EstimatorSettings:
         "help": "ICP rejection distance at the last iteration, metres"})
     icp_trim: float = field(default=1.0, metadata={
         "help": "ICP: keep this closest fraction of the in-threshold matches (1: all)"})
+    multi_start: bool = field(default=False, metadata={
+        "help": "finish with ICP from many start rotations, keeping the pose that best "
+                "explains the crop's depth and colour (rede.multistart; replaces --icp)"})
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -225,6 +228,11 @@ class PoseEstimator:
         self._r0 = torch.tensor([sampling_residual(objects[i].model_points[:M]) for i in ids],
                                 device=self.device)
         self._index = {i: objects.index_of(i) for i in ids}
+        from rede.multistart import MultiStartConfig
+
+        #: Hypotheses and verification weights of ``settings.multi_start``.
+        self.multi_start_cfg = MultiStartConfig()
+        self._surfaces, self._dense = None, None
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu",
@@ -304,7 +312,7 @@ class PoseEstimator:
                                         batch["choose"].to(self.device), idx,
                                         self._kps[idx], self._mp[idx], self.settings, generator)
                 R, t, refined, info = self._refine(idx, points, est.R, est.t,
-                                                   out["embedding"], refine, icp)
+                                                   out["embedding"], refine, icp, batch)
         finally:
             self.model.train(was_training)
         final = est if (R is est.R and t is est.t) else dataclasses.replace(est, R=R, t=t)
@@ -336,7 +344,7 @@ class PoseEstimator:
                 finally:
                     self.model.train(was_training)
             R, t, refined, info = self._refine(idx, points, R.to(self.device),
-                                               t.to(self.device), embedding, refine, icp)
+                                               t.to(self.device), embedding, refine, icp, batch)
         return R, t, {"refined": refined, "icp": info}
 
     def _refining(self, refine: bool | None) -> bool:
@@ -346,9 +354,11 @@ class PoseEstimator:
         return bool(refine)
 
     def _refine(self, idx: Tensor, points: Tensor, R: Tensor, t: Tensor,
-                embedding: Tensor | None, refine: bool | None, icp: bool | None):
-        """Refiner then ICP on head indices ``idx`` -> (R, t, (R, t) after the refiner or
-        None, ICP info or None); call under no_grad."""
+                embedding: Tensor | None, refine: bool | None, icp: bool | None,
+                batch: dict | None = None):
+        """Refiner then ICP (multi-start ICP when ``settings.multi_start``; it needs the
+        batch's ``rgb``, ``choose``, ``depth_roi``, ``K`` and ``depth_box``) on head indices ``idx``
+        -> (R, t, (R, t) after the refiner or None, ICP info or None); call under no_grad."""
         from rede.refiner import refine as run_refiner
 
         s = self.settings
@@ -367,7 +377,13 @@ class PoseEstimator:
             t = torch.where(finite.view(-1, 1), tr.to(t.dtype), t)
             refined = (R, t)
             finite = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(t).all(1)
-        if (s.icp if icp is None else icp) and bool(finite.any()):
+        if s.multi_start and (icp is None or icp) and bool(finite.any()):
+            rows = finite.nonzero().squeeze(1)
+            Ri, ti, info = self._multi_start(idx, rows, points, R, t, batch)
+            R, t = R.clone(), t.clone()
+            R[rows], t[rows] = Ri.to(R.dtype), ti.to(t.dtype)
+            info = {**info, "rows": rows}
+        elif (s.icp if icp is None else icp) and bool(finite.any()):
             from rede.icp import icp as run_icp
 
             rows = finite.nonzero().squeeze(1)
@@ -379,6 +395,37 @@ class PoseEstimator:
             R[rows], t[rows] = Ri.to(R.dtype), ti.to(t.dtype)
             info = {**info, "rows": rows}
         return R, t, refined, info
+
+    def _multi_start(self, idx: Tensor, rows: Tensor, points: Tensor, R: Tensor, t: Tensor,
+                     batch: dict | None):
+        """:func:`rede.multistart.multi_start_icp` of batch rows ``rows``."""
+        from rede import multistart
+        from rede.data import IMAGENET_MEAN, IMAGENET_STD
+
+        need = ("rgb", "choose", "depth_roi", "K", "depth_box")
+        missing = [k for k in need if batch is None or k not in batch]
+        if missing:
+            raise InputError(f"multi-start ICP needs the batch keys {list(need)}; missing "
+                             f"{missing} (crops from rede.data.crop_and_sample have them)")
+        if getattr(self, "_surfaces", None) is None:
+            self._surfaces = multistart.SurfaceIndex({
+                i: (o.model_points if o.surface_points is None else o.surface_points,
+                    o.surface_colors) for i, o in self.objects.items()})
+            dense = [self.objects[i].surface_points for i in self.obj_ids]
+            self._dense = None if any(d is None for d in dense) else torch.tensor(
+                np.stack([d[:min(len(x) for x in dense)] for d in dense]), device=self.device)
+        s, dev = self.settings, self.device
+        take = lambda k: torch.as_tensor(batch[k]).to(dev)[rows]
+        colours = multistart.observed_colours(take("rgb").float(), take("choose"),
+                                              torch.tensor(IMAGENET_MEAN), torch.tensor(IMAGENET_STD))
+        obj_ids = [self.obj_ids[int(i)] for i in idx[rows]]
+        return multistart.multi_start_icp(
+            R[rows].double(), t[rows].double(), obj_ids, points[rows], colours,
+            self._mp[idx[rows]], self._kps[idx[rows], -1], self._surfaces, take("depth_roi"),
+            take("K"), take("depth_box"), self.multi_start_cfg,
+            dict(iterations=s.icp_iterations, max_distance=s.icp_max_distance,
+                 min_distance=s.icp_min_distance, trim=s.icp_trim),
+            None if self._dense is None else self._dense[idx[rows]])
 
     def model_points(self, obj_id: Tensor) -> Tensor:
         """(B,) obj_ids -> (B, M, 3) model points (model frame, metres) on the device."""
@@ -433,6 +480,9 @@ class PoseEstimator:
         batch = {"rgb": torch.from_numpy(np.stack([c["rgb"] for c in crops])),
                  "points": torch.from_numpy(np.stack([c["points"] for c in crops])),
                  "choose": torch.from_numpy(np.stack([c["choose"] for c in crops])),
+                 "depth_roi": torch.from_numpy(np.stack([c["depth_roi"] for c in crops])),
+                 "depth_box": torch.from_numpy(np.stack([c["depth_box"] for c in crops])),
+                 "K": torch.from_numpy(np.repeat(K[None].astype(np.float32), len(crops), 0)),
                  "obj_id": torch.tensor(ids, dtype=torch.long)}
         est = self.estimate_batch(batch)
         score = self.score(batch, est)

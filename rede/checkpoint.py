@@ -58,6 +58,12 @@ def object_table_to_dict(objects: Mapping[int, ObjectInfo]) -> dict[int, dict]:
             "sym_continuous": [[[float(a) for a in axis], [float(v) for v in offset]]
                                for axis, offset in o.sym_continuous],
         }
+        if o.surface_points is not None:
+            out[int(obj_id)]["surface_points"] = torch.tensor(
+                np.asarray(o.surface_points, np.float32))
+        if o.surface_colors is not None:
+            out[int(obj_id)]["surface_colors"] = torch.tensor(
+                np.asarray(o.surface_colors, np.uint8))
     return out
 
 
@@ -67,14 +73,18 @@ def object_table_from_dict(data: Mapping) -> ObjectTable:
     for obj_id, d in data.items():
         arrays = {k: np.asarray(torch.as_tensor(d[k]).numpy(), np.float32)
                   for k in ("model_points", "keypoints", "sym_discrete")}
+        for k, dtype in (("surface_points", np.float32), ("surface_colors", np.uint8)):
+            arrays[k] = (np.asarray(torch.as_tensor(d[k]).numpy(), dtype) if k in d else None)
         for a in arrays.values():
-            a.flags.writeable = False
+            if a is not None:
+                a.flags.writeable = False
         infos[int(obj_id)] = ObjectInfo(
             obj_id=int(obj_id), model_points=arrays["model_points"], keypoints=arrays["keypoints"],
             diameter=float(d["diameter"]), symmetric=bool(d["symmetric"]),
             sym_discrete=arrays["sym_discrete"].reshape(-1, 4, 4),
             sym_continuous=tuple((tuple(axis), tuple(offset))
-                                 for axis, offset in d["sym_continuous"]))
+                                 for axis, offset in d["sym_continuous"]),
+            surface_points=arrays["surface_points"], surface_colors=arrays["surface_colors"])
     return ObjectTable(infos)
 
 

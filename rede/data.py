@@ -99,6 +99,21 @@ class DataConfig:
 
 
 # --------------------------------------------------------------------------- preprocessing
+#: The depth crop (``depth_roi``, for :mod:`rede.multistart`'s free-space test) covers the
+#: colour crop's box scaled by this about its centre: a wrong pose hypothesis often sticks
+#: out of the object's visible box.
+DEPTH_ROI_SCALE = 2.0
+
+
+def scale_box(box: np.ndarray, factor: float) -> np.ndarray:
+    """A square box [x0, y0, x1, y1] scaled by ``factor`` about its centre -> (4,) int64."""
+    side = int(box[2] - box[0])
+    new = max(1, int(round(side * factor)))
+    x0 = int(box[0]) + (side - new) // 2
+    y0 = int(box[1]) + (side - new) // 2
+    return np.array([x0, y0, x0 + new, y0 + new], np.int64)
+
+
 def square_box(bbox_xywh, crop_scale: float = 1.1, crop_margin: int = 4) -> np.ndarray:
     """BOP box [x, y, w, h] -> square crop box (4,) int64 ``[x0, y0, x1, y1]`` (x1, y1 exclusive).
 
@@ -158,7 +173,10 @@ def crop_and_sample(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: np.
     rgb (H, W, 3) uint8, depth (H, W) float metres (0 / NaN / inf = missing), mask (H, W)
     bool, K (3, 3).  ``augment``: training augmentations, None at inference.
     Returns {"rgb" (3, S, S) float32, "points" (N, 3) float32 metres, "choose" (N,) int64,
-    "box" (4,) int64 [x0, y0, x1, y1] in the image, "n_valid" int}; None when fewer than
+    "box" (4,) int64 [x0, y0, x1, y1] in the image, "depth_roi" (S, S) float32 metres (the
+    depth of "depth_box" (4,) int64, the box scaled by :data:`DEPTH_ROI_SCALE`,
+    nearest-neighbour resized, 0 = missing: the free-space test of :mod:`rede.multistart`),
+    "n_valid" int}; None when fewer than
     ``max(3, cfg.min_valid_points)`` mask pixels have valid depth (empty mask, no depth...).
     """
     rng = np.random.default_rng(0) if rng is None else rng
@@ -189,8 +207,12 @@ def crop_and_sample(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: np.
     crop = cv2.resize(np.ascontiguousarray(rgb_r), (S, S), interpolation=interp)
     if augment is not None:
         crop = augment_photometric(crop, rng, augment)
+    depth_box = scale_box(box, DEPTH_ROI_SCALE)
+    depth_s = cv2.resize(np.ascontiguousarray(extract_roi(depth, depth_box), np.float32), (S, S),
+                         interpolation=cv2.INTER_NEAREST)
+    depth_s[~valid_depth(depth_s)] = 0.0
     return {"rgb": normalize_rgb(crop), "points": points, "choose": cv * S + cu,
-            "box": box, "n_valid": n_valid}
+            "box": box, "depth_roi": depth_s, "depth_box": depth_box, "n_valid": n_valid}
 
 
 def keypoint_targets(points: np.ndarray, R: np.ndarray, t: np.ndarray,
@@ -287,7 +309,8 @@ class PoseDataset(Dataset):
     (N,) int64, ``R`` (3, 3), ``t`` (3,) float32 (camera from model), ``model_points``
     (M, 3), ``keypoints`` (K, 3) float32 model frame, ``kp_targets`` (N, K, 3) float32,
     ``obj_id``, ``obj_index`` int64, ``symmetric`` bool, ``diameter`` float32, ``frame`` (3,)
-    int64 (scene_id, im_id, gt_id), ``K`` (3, 3) float32, ``box`` (4,) int64, ``n_valid`` int64.
+    int64 (scene_id, im_id, gt_id), ``K`` (3, 3) float32, ``box`` (4,) int64, ``depth_roi`` (S, S)
+    float32, ``depth_box`` (4,) int64, ``n_valid`` int64.
 
     An item whose sample is unusable (too few valid points after masking / augmentation) is
     redrawn, then replaced by a random other item (deterministically); :class:`DataError`
@@ -354,6 +377,8 @@ class PoseDataset(Dataset):
             "frame": torch.tensor(frame.frame, dtype=torch.int64),
             "K": torch.tensor(frame.K, dtype=torch.float32),
             "box": torch.from_numpy(s["box"]),
+            "depth_roi": torch.from_numpy(s["depth_roi"]),
+            "depth_box": torch.from_numpy(s["depth_box"]),
             "n_valid": torch.tensor(s["n_valid"], dtype=torch.int64),
         }
 

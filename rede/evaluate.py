@@ -286,7 +286,7 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
              targets: str | Path | None = None, frames=None, models: str | Path | None = None,
              doe_keypoints: bool = True, temperature: float | None = None,
              refine: bool | None = None, refine_iterations: int | None = None,
-             icp: bool = False, icp_iterations: int | None = None,
+             icp: bool = False, icp_iterations: int | None = None, multi_start: bool = False,
              max_samples: int | None = None, batch_size: int = 16, num_workers: int = 0,
              device: str = "cpu", seed: int = 0, json_path: str | Path | None = None,
              plots_dir: str | Path | None = None, progress: bool = False) -> dict:
@@ -296,7 +296,8 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
     ``keyframe``) with the models of ``models`` (see the module docstring).  ``refine``,
     ``refine_iterations``, ``icp``, ``icp_iterations``: as
     :meth:`rede.api.PoseEstimator.from_checkpoint` (default: refine when the checkpoint has
-    a refiner, no ICP).
+    a refiner, no ICP); ``multi_start``: finish with multi-start ICP and pose verification
+    instead (:mod:`rede.multistart`).
 
     Returns the report: {"settings", "objects" [row], "mean" row, "all" row, "failed",
     "occlusion" {criterion: curve}, "samples" {key: list}, "table" (text)}; writes it as JSON
@@ -310,7 +311,8 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
     from rede import plots
 
     data_root = Path(data_root)
-    settings = {"doe_keypoints": bool(doe_keypoints), "seed": int(seed)}
+    settings = {"doe_keypoints": bool(doe_keypoints), "seed": int(seed),
+                "multi_start": bool(multi_start)}
     if temperature is not None:
         settings["temperature"] = float(temperature)
     pe = PoseEstimator.from_checkpoint(ckpt, device=device, method=estimator, refine=refine,
@@ -433,6 +435,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--icp", action="store_true",
                    help="finish with point-to-point ICP on the object's depth points")
     p.add_argument("--icp-iterations", type=int, help="ICP iterations (default: 20)")
+    p.add_argument("--multi-start", action="store_true",
+                   help="finish with ICP from many start rotations and keep the pose that best "
+                        "explains the crop's depth and colour (instead of --icp)")
     p.add_argument("--ablation", action="store_true",
                    help="print the ablation table (SVD / DOE keypoints / DOE pose / + refiner "
                         "/ + ICP) for ground-truth and noisy masks, instead of one evaluation")
@@ -470,13 +475,14 @@ def run(args) -> int:
                       frames=args.frames, models=args.models, doe_keypoints=args.doe_keypoints,
                       temperature=args.temperature, refine=args.refine,
                       refine_iterations=args.refine_iterations, icp=args.icp,
-                      icp_iterations=args.icp_iterations,
+                      icp_iterations=args.icp_iterations, multi_start=args.multi_start,
                       max_samples=args.max_samples, batch_size=args.batch_size,
                       num_workers=args.workers, device=device, seed=args.seed,
                       json_path=args.json_path, plots_dir=args.plots_dir,
                       progress=not args.quiet)
     s = report["settings"]
-    stages = "".join([" + refiner" if s["refine"] else "", " + ICP" if s["icp"] else ""])
+    stages = "".join([" + refiner" if s["refine"] else "",
+                      " + multi-start ICP" if s["multi_start"] else " + ICP" if s["icp"] else ""])
     print(f"{s['estimator']}{stages} estimator, {s['mask']} masks, {s['n_samples']} samples "
           f"({report['failed']} failed) of {s['data']} ({s['format']} {s['split']}"
           + (f", targets {s['targets']}" if s.get("targets") else "") + ")")

@@ -27,7 +27,7 @@ from datagen import bop
 log = logging.getLogger(__name__)
 
 #: Bump when the cached content or its computation changes.
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 CACHE_DIRNAME = ".rede_cache"
 #: Surface samples the keypoints are chosen from (model points are a prefix of them).
 N_DENSE = 4096
@@ -116,6 +116,10 @@ class ObjectInfo:
     symmetric: bool                 # models_info gives a discrete or continuous symmetry
     sym_discrete: np.ndarray        # (S, 4, 4) float32 model -> model transforms, metres
     sym_continuous: tuple[tuple[tuple[float, ...], tuple[float, ...]], ...]  # ((axis), (offset m))
+    #: (D, 3) float32 dense surface samples and their (D, 3) uint8 colours (None: the model
+    #: has no colours), for verifying pose hypotheses (:mod:`rede.multistart`); optional.
+    surface_points: np.ndarray | None = None
+    surface_colors: np.ndarray | None = None
 
 
 class ObjectTable(Mapping):
@@ -156,6 +160,18 @@ def _symmetries(entry: dict) -> tuple[np.ndarray, tuple]:
     return disc.astype(np.float32), cont
 
 
+def vertex_colors_at(model: dict, points: np.ndarray) -> np.ndarray | None:
+    """Colours of a :func:`datagen.bop.load_ply` model (mm) at surface points (P, 3) metres:
+    the nearest vertex's -> (P, 3) uint8, or None when the model has no vertex colours."""
+    from scipy.spatial import cKDTree
+
+    colors = model.get("colors")
+    if colors is None or len(colors) != len(model["pts"]):
+        return None
+    _, nearest = cKDTree(np.asarray(model["pts"], np.float64) / 1000.0).query(points)
+    return np.asarray(colors, np.uint8)[nearest]
+
+
 def compute_object_info(obj_id: int, ply: dict, entry: dict, n_model_points: int = 500,
                         n_fps: int = 8, seed: int = 0) -> ObjectInfo:
     """An :class:`ObjectInfo` from a loaded PLY (mm) and its ``models_info`` entry (mm)."""
@@ -164,16 +180,20 @@ def compute_object_info(obj_id: int, ply: dict, entry: dict, n_model_points: int
     diameter = float(entry["diameter"]) / 1000.0 if "diameter" in entry else \
         bop.model_info(ply["pts"])["diameter"] / 1000.0
     disc, cont = _symmetries(entry)
+    colors = vertex_colors_at(ply, dense)
     return ObjectInfo(obj_id=int(obj_id), model_points=dense[:n_model_points].astype(np.float32),
                       keypoints=kps.astype(np.float32), diameter=diameter,
-                      symmetric=bool(len(disc) or len(cont)), sym_discrete=disc, sym_continuous=cont)
+                      symmetric=bool(len(disc) or len(cont)), sym_discrete=disc, sym_continuous=cont,
+                      surface_points=dense.astype(np.float32), surface_colors=colors)
 
 
 def _to_npz(info: ObjectInfo) -> bytes:
     buf = io.BytesIO()
     np.savez(buf, obj_id=info.obj_id, model_points=info.model_points, keypoints=info.keypoints,
              diameter=info.diameter, symmetric=info.symmetric, sym_discrete=info.sym_discrete,
-             sym_continuous=json.dumps(info.sym_continuous))
+             sym_continuous=json.dumps(info.sym_continuous),
+             **({} if info.surface_points is None else {"surface_points": info.surface_points}),
+             **({} if info.surface_colors is None else {"surface_colors": info.surface_colors}))
     return buf.getvalue()
 
 
@@ -183,7 +203,9 @@ def _from_npz(path: Path) -> ObjectInfo:
         return ObjectInfo(obj_id=int(z["obj_id"]), model_points=z["model_points"],
                           keypoints=z["keypoints"], diameter=float(z["diameter"]),
                           symmetric=bool(z["symmetric"]), sym_discrete=z["sym_discrete"],
-                          sym_continuous=cont)
+                          sym_continuous=cont,
+                          surface_points=z["surface_points"] if "surface_points" in z else None,
+                          surface_colors=z["surface_colors"] if "surface_colors" in z else None)
 
 
 @lru_cache(maxsize=256)
@@ -215,8 +237,10 @@ def _cached_object_info(obj_id: int, ply_path: str, ply_stat: tuple, entry_json:
 
 def _frozen(info: ObjectInfo) -> ObjectInfo:
     """Make the arrays of a cached (shared) info read-only."""
-    for a in (info.model_points, info.keypoints, info.sym_discrete):
-        a.flags.writeable = False
+    for a in (info.model_points, info.keypoints, info.sym_discrete, info.surface_points,
+              info.surface_colors):
+        if a is not None:
+            a.flags.writeable = False
     return info
 
 

@@ -270,7 +270,8 @@ def object_info(obj_id: int, vertices: np.ndarray, faces: np.ndarray | None, sym
     return ObjectInfo(obj_id=int(obj_id), model_points=dense[:n_model_points].astype(np.float32),
                       keypoints=model_keypoints(dense, n_fps, seed).astype(np.float32),
                       diameter=mesh_diameter(v), symmetric=bool(symmetric),
-                      sym_discrete=np.zeros((0, 4, 4), np.float32), sym_continuous=())
+                      sym_discrete=np.zeros((0, 4, 4), np.float32), sym_continuous=(),
+                      surface_points=dense.astype(np.float32))
 
 
 @lru_cache(maxsize=64)

@@ -97,8 +97,31 @@ def load_yaml(path: str | Path, section: str | None = None) -> dict:
     return data
 
 
+def _field_default(cls, name: str):
+    """The default value of field ``name`` of dataclass ``cls`` (MISSING when it has none)."""
+    f = next(f for f in dataclasses.fields(cls) if f.name == name)
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return f.default
+
+
+def _overlay(base, data: dict) -> dict:
+    """``data`` on top of the fields of dataclass instance ``base``, nested dataclasses merged
+    the same way (so a partial section keeps the parent's own defaults for the rest)."""
+    out = {f.name: getattr(base, f.name) for f in dataclasses.fields(base)}
+    for key, value in data.items():
+        if isinstance(value, dict) and dataclasses.is_dataclass(out.get(key)):
+            value = _overlay(out[key], value)
+        out[key] = value
+    return out
+
+
 def from_dict(cls: type[T], data: dict, where: str = "config") -> T:
-    """Build dataclass ``cls`` from a mapping, rejecting unknown keys and converting sequences."""
+    """Build dataclass ``cls`` from a mapping, rejecting unknown keys and converting sequences.
+
+    A nested dataclass given as a mapping starts from that field's default in ``cls`` (for
+    example ``DatagenConfig.scene``'s own physics settings), not from its class defaults.
+    """
     hints = _resolve_types(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(data) - names
@@ -109,6 +132,11 @@ def from_dict(cls: type[T], data: dict, where: str = "config") -> T:
     for key, value in data.items():
         tp = _strip_optional(hints[key])
         if dataclasses.is_dataclass(tp) and isinstance(value, dict):
+            base = _field_default(cls, key)
+            if dataclasses.is_dataclass(base) and type(base) is tp:
+                unknown = set(value) - {f.name for f in dataclasses.fields(tp)}
+                if not unknown:
+                    value = _overlay(base, value)
             value = from_dict(tp, value, f"{where}.{key}")
         elif typing.get_origin(tp) is tuple and isinstance(value, (list, tuple)):
             value = tuple(value)

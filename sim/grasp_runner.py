@@ -65,6 +65,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="torch device of the rede source")
     parser.add_argument("--icp", action="store_true",
                         help="rede source: finish each pose with ICP on the observed depth")
+    parser.add_argument("--multi-start", action="store_true",
+                        help="rede source: finish each pose with ICP from many start rotations, "
+                             "keeping the one that best explains depth and colour (rede.multistart)")
     parser.add_argument("--quiet", action="store_true", help="no per-pick lines")
 
 
@@ -272,7 +275,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         source = make_pose_source(args.pose_source, env.objects, args.ckpt, args.noise_translation,
                                   args.noise_rotation, args.seed, args.model_frame, args.device,
-                                  args.icp)
+                                  args.icp, args.multi_start)
         log = None if args.quiet else print
         episodes, picks, frames = [], [], []
         for k in range(args.episodes):

@@ -120,9 +120,10 @@ class RedePoseSource:
     name, kind = "rede", "pose"
 
     def __init__(self, ckpt, objects=None, model_frame: str = "mesh", device: str = "cpu",
-                 icp: bool = False):
+                 icp: bool = False, multi_start: bool = False):
         from rede.api import PoseEstimator           # lazily: the env never needs rede
-        self.estimator = PoseEstimator.from_checkpoint(ckpt, device=device, icp=icp)
+        self.estimator = PoseEstimator.from_checkpoint(ckpt, device=device, icp=icp,
+                                                       multi_start=multi_start)
         if model_frame not in ("mesh", "ycbv"):
             raise PoseSourceError(f"model_frame must be 'mesh' or 'ycbv', got {model_frame!r}")
         self.T_model_mesh: dict[int, np.ndarray] = {}
@@ -237,11 +238,34 @@ def choose_target(estimates: dict[int, tuple[np.ndarray, float]], obs: dict,
     return order[0]
 
 
+def check_checkpoint_objects(estimator, objects, tolerance: float = 0.15) -> None:
+    """PoseSourceError when an env object and the checkpoint's object of the same id differ
+    in size by more than ``tolerance`` (relative diameter): a checkpoint trained on other
+    objects (YCB ids on the procedural set, say) would estimate poses of the wrong models."""
+    from sim.objects import mesh_diameter, sample_surface_points
+
+    bad = []
+    for spec in objects or []:
+        if spec.obj_id not in estimator.obj_ids:
+            continue
+        d_env = mesh_diameter(sample_surface_points(spec, 2000))
+        d_ckpt = float(estimator.objects[spec.obj_id].diameter)
+        if abs(d_env - d_ckpt) > tolerance * d_ckpt:
+            bad.append(f"{spec.name} (id {spec.obj_id}): {100 * d_env:.1f} cm here, "
+                       f"{100 * d_ckpt:.1f} cm in the checkpoint")
+    if bad:
+        raise PoseSourceError(f"the checkpoint's objects do not match the environment's "
+                              f"({'; '.join(bad[:3])}{'; ...' if len(bad) > 3 else ''}): pass "
+                              f"the objects it was trained on (--objects DIR or $REDE_YCB_DIR)")
+
+
 def make_pose_source(name: str, objects=None, ckpt=None, translation: float = 0.01,
                      rotation_deg: float = 5.0, seed: int = 0, model_frame: str = "mesh",
-                     device: str = "cpu", icp: bool = False) -> PoseSource:
+                     device: str = "cpu", icp: bool = False,
+                     multi_start: bool = False) -> PoseSource:
     """A pose source by name (one of :data:`SOURCES`); ``objects`` the env's ObjectSpecs;
-    ``icp``: the rede source finishes each pose with ICP on the observed depth."""
+    ``icp``: the rede source finishes each pose with ICP on the observed depth;
+    ``multi_start``: with multi-start ICP and pose verification (:mod:`rede.multistart`)."""
     if name == "oracle":
         return OraclePoseSource()
     if name == "noisy":
@@ -253,7 +277,9 @@ def make_pose_source(name: str, objects=None, ckpt=None, translation: float = 0.
     if name == "rede":
         if ckpt is None:
             raise PoseSourceError("the rede pose source needs a checkpoint (--ckpt)")
-        return RedePoseSource(ckpt, objects, model_frame, device, icp)
+        source = RedePoseSource(ckpt, objects, model_frame, device, icp, multi_start)
+        check_checkpoint_objects(source.estimator, objects)
+        return source
     if name == "centroid":
         return CentroidGraspSource()
     raise PoseSourceError(f"unknown pose source {name!r}; choose one of {', '.join(SOURCES)}")

@@ -54,7 +54,8 @@ def test_items_have_fixed_shapes_and_dtypes(root):
               "obj_id": ((), torch.int64), "obj_index": ((), torch.int64),
               "symmetric": ((), torch.bool), "diameter": ((), torch.float32),
               "frame": ((3,), torch.int64), "K": ((3, 3), torch.float32),
-              "box": ((4,), torch.int64), "n_valid": ((), torch.int64)}
+              "box": ((4,), torch.int64), "depth_roi": ((S, S), torch.float32),
+              "depth_box": ((4,), torch.int64), "n_valid": ((), torch.int64)}
     assert set(item) == set(expect)
     for k, (shape, dtype) in expect.items():
         assert tuple(item[k].shape) == shape and item[k].dtype == dtype, k

@@ -138,3 +138,24 @@ def test_rede_source_maps_the_ycbv_frame_back_to_the_mesh_frame(tmp_path):
     assert np.allclose(c[oid][0][:3, :3].T @ c[oid][0][:3, :3], np.eye(3), atol=1e-5)
     with pytest.raises(PoseSourceError, match="T_g16k_to_ycbv"):
         RedePoseSource(ckpt, [ObjectSpec("y", oid, tmp_path, tmp_path)], model_frame="ycbv")
+
+
+def test_rede_source_refuses_a_checkpoint_of_other_objects(tmp_path):
+    """YCB ids on the procedural set (the same ids, other shapes) must not pass silently."""
+    import trimesh
+
+    import fixtures_rede
+    from fixtures_bop import BOX_ID
+    from sim.objects import ObjectSpec
+    root = fixtures_rede.build(tmp_path / "bop", n_scenes=1)
+    ckpt = fixtures_rede.untrained_checkpoint(root, tmp_path / "tiny.pt")
+
+    def spec(extents, name):
+        path = tmp_path / f"{name}.obj"
+        trimesh.creation.box(extents=extents).export(path)
+        return ObjectSpec(name=name, obj_id=BOX_ID, mesh_path=path, collision_path=path)
+
+    same = spec((0.06, 0.04, 0.09), "same_box")             # the fixture's box
+    make_pose_source("rede", [same], ckpt=ckpt)
+    with pytest.raises(PoseSourceError, match="big_box.*--objects"):
+        make_pose_source("rede", [spec((0.3, 0.2, 0.1), "big_box")], ckpt=ckpt)

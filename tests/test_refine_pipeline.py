@@ -254,3 +254,37 @@ def test_broken_refined_checkpoints_give_one_line_errors(refined, root, tmp_path
         with pytest.raises(CheckpointError, match="refiner") as e:
             PoseEstimator.from_checkpoint(p)
         assert f"{name}.pt" in str(e.value) and "\n" not in str(e.value), name
+
+
+def test_multi_start_icp_recovers_rotations_icp_cannot(root, ckpt):
+    """Starts turned 90 degrees about the box's long axis (and 1 cm off): plain ICP keeps
+    most of them in the wrong orientation, multi-start ICP finds the box's faces again
+    (ADD-S, since this fixture's models have no colours to tell a flip apart)."""
+    import roma
+
+    pe = PoseEstimator.from_checkpoint(ckpt, multi_start=True)
+    batch = _dataset_batch(pe, root)
+    box = batch["obj_id"] == BOX_ID
+    batch = {k: v[box] for k, v in batch.items()}
+    B = len(batch["obj_id"])
+    turn = roma.rotvec_to_rotmat(torch.tensor([0.0, 0.0, np.pi / 2])).expand(B, 3, 3)
+    R0 = batch["R"] @ turn
+    t0 = batch["t"] + torch.tensor([0.01, 0.0, 0.0])
+    mp = pe.model_points(batch["obj_id"]).double()
+    adds = lambda R, t: metrics.adds(R.double(), t.double(), batch["R"].double(),
+                                     batch["t"].double(), mp)
+    from rede.icp import icp
+
+    R_icp, t_icp, _ = icp(R0.double(), t0.double(), mp, batch["points"].double(), iterations=20)
+    R, t, info = pe.refine_pose(batch, R0, t0)
+    assert info["icp"]["hypotheses"] == 72 and info["icp"]["chosen"].shape == (B,)
+    plain, multi = adds(R_icp, t_icp), adds(R, t)
+    assert float((plain > 0.01).double().mean()) >= 0.5, plain
+    assert bool((multi < 0.008).all()) and multi.mean() < 0.5 * plain.mean(), (plain, multi)
+    # the stage needs the crop's depth and box
+    with pytest.raises(UserError, match="depth_roi"):
+        pe.refine_pose({k: v for k, v in batch.items() if k != "depth_roi"}, R0, t0)
+    # through frames and the eval command
+    rgb, depth, K, masks, _ = load_frame(root, 1, 1)
+    out = pe.estimate(rgb, depth, K, masks)
+    assert set(out) == set(masks) and all(np.isfinite(R).all() for R, _, _ in out.values())

@@ -256,3 +256,24 @@ def test_config_from_yaml_dict():
     assert from_dict(SceneConfig, to_dict(cfg)) == cfg
     with pytest.raises(ConfigError, match="objects_per_scene"):
         from_dict(SceneConfig, {"objects_per_scene": [4, 2]}, "scene.yaml")
+
+
+def test_a_partial_section_keeps_the_parents_own_defaults():
+    """datagen settles with 20 solver iterations, the grasp env drops over a smaller area:
+    giving one other scene field in YAML must not reset those to SceneConfig's defaults."""
+    from datagen.generate import DATAGEN_SOLVER_ITERATIONS, DatagenConfig
+    from sim.env import PickClutterConfig
+
+    assert DatagenConfig().scene.physics.solver_iterations == DATAGEN_SOLVER_ITERATIONS != \
+        PhysicsConfig().solver_iterations
+    d = from_dict(DatagenConfig, {"scene": {"objects_per_scene": [2, 3]}})
+    assert d.scene.objects_per_scene == (2, 3)
+    assert d.scene.physics.solver_iterations == DATAGEN_SOLVER_ITERATIONS
+    d = from_dict(DatagenConfig, {"scene": {"physics": {"time_step": 0.005}}})
+    assert d.scene.physics == PhysicsConfig(time_step=0.005,
+                                            solver_iterations=DATAGEN_SOLVER_ITERATIONS)
+    e = from_dict(PickClutterConfig, {"scene": {"objects_per_scene": [3, 3]}})
+    assert e.scene.drop_extent == PickClutterConfig().scene.drop_extent != SceneConfig().drop_extent
+    assert e.scene.physics.solver_iterations == PhysicsConfig().solver_iterations
+    with pytest.raises(ConfigError, match="wobble"):
+        from_dict(DatagenConfig, {"scene": {"wobble": 1}})

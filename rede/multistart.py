@@ -1,0 +1,314 @@
+"""Multi-start ICP with pose verification: a model-based last stage for poor rotations.
+
+ICP (:func:`rede.icp.icp`) only corrects a pose that is already close (a few centimetres,
+some tens of degrees).  When the network's rotation is far off but its translation is fair
+(a box seen flipped, a can turned about its axis), this stage
+
+1. seeds ``H`` pose hypotheses around the estimate: its rotation composed with the 24
+   rotations of the cube group in the model's principal axes (the flips and quarter turns a
+   box-like or can-like shape allows) and ``n_random`` fixed random rotations, all about the
+   model's bounding-box centre, which stays where the estimate put it;
+2. runs a coarse ICP from every hypothesis at once (``coarse_points`` scene points against
+   ``coarse_model_points`` model points);
+3. verifies each converged hypothesis against the observation with three terms, combined as
+   ``colour_weight * colour - geometry_weight * geometry - free_space_weight * free_space``:
+
+   - ``geometry``: the fraction of scene points farther than ``inlier_distance`` from the
+     nearest dense surface sample (0 = every point explained);
+   - ``colour``: the Pearson correlation between the observed colour of each scene point
+     within ``colour_distance`` of the surface and the model's colour at its nearest surface
+     sample, on chromaticity (r, g over r + g + b: blind to shading) and intensity, averaged
+     over the three (invariant to the light's gain and offset); 0 when the model has no
+     colours;
+   - ``free_space``: the fraction of model points that project into the crop in front of
+     the observed depth by more than ``free_space_margin`` (the sensor would have seen the
+     object there).  The depth is eroded (a minimum over ``erode`` x ``erode`` crop
+     pixels) so that silhouette edges do not count;
+
+4. refines the ``top`` best hypotheses with the full ICP (on a dense model sample when one is
+   given: the final accuracy is bounded by the model's point spacing) and keeps the
+   best-verified one.
+
+Everything is batched over objects ``B`` and hypotheses ``H``; costs ~``B * H * coarse
+points * coarse model points`` distances per coarse iteration.
+"""
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+import roma
+import torch
+import torch.nn.functional as F
+from scipy.spatial import cKDTree
+from torch import Tensor
+
+from rede.icp import icp
+from sim.config import ConfigError
+
+
+@dataclass
+class MultiStartConfig:
+    """Hypotheses, coarse ICP and verification weights of :func:`multi_start_icp`."""
+    n_random: int = field(default=48, metadata={
+        "help": "random start rotations added to the 24 cube-group rotations"})
+    seed: int = field(default=0, metadata={"help": "seed of the random start rotations"})
+    coarse_points: int = field(default=128, metadata={
+        "help": "scene points per hypothesis in the coarse ICP"})
+    coarse_model_points: int = field(default=256, metadata={
+        "help": "model points per hypothesis in the coarse ICP"})
+    coarse_iterations: int = field(default=15, metadata={"help": "coarse ICP iterations"})
+    max_distance: float = field(default=0.03, metadata={
+        "help": "coarse ICP rejection distance at the first iteration, metres"})
+    top: int = field(default=8, metadata={
+        "help": "best-verified hypotheses refined with the full ICP"})
+    inlier_distance: float = field(default=0.005, metadata={
+        "help": "verification: a scene point this close to the surface is explained, metres"})
+    colour_distance: float = field(default=0.01, metadata={
+        "help": "verification: scene points this close to the surface compare colours, metres"})
+    free_space_margin: float = field(default=0.015, metadata={
+        "help": "verification: how far in front of the observed depth a model point counts "
+                "as a violation, metres"})
+    erode: int = field(default=3, metadata={
+        "help": "verification: side of the depth erosion window, crop pixels"})
+    geometry_weight: float = field(default=1.0, metadata={"help": "weight of the geometry term"})
+    colour_weight: float = field(default=1.0, metadata={"help": "weight of the colour term"})
+    free_space_weight: float = field(default=2.0, metadata={
+        "help": "weight of the free-space term"})
+
+    def __post_init__(self):
+        if self.n_random < 0 or self.top < 1 or self.coarse_iterations < 0:
+            raise ConfigError(f"multi-start: need n_random >= 0, top >= 1, coarse_iterations "
+                              f">= 0; got {self.n_random}, {self.top}, {self.coarse_iterations}")
+        if self.coarse_points < 3 or self.coarse_model_points < 3:
+            raise ConfigError("multi-start: coarse_points and coarse_model_points must be >= 3")
+        if not (self.inlier_distance > 0 and self.colour_distance > 0 and self.max_distance > 0
+                and self.free_space_margin > 0):
+            raise ConfigError("multi-start: inlier_distance, colour_distance, max_distance and "
+                              "free_space_margin must be > 0")
+        if self.erode < 1 or self.erode % 2 == 0:
+            raise ConfigError(f"multi-start: erode must be an odd number >= 1, got {self.erode}")
+
+
+# --------------------------------------------------------------------------- hypotheses
+def cube_rotations(dtype=torch.float64) -> Tensor:
+    """The 24 rotations of the cube (signed permutation matrices of determinant 1),
+    identity first -> (24, 3, 3)."""
+    mats = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            m = np.zeros((3, 3))
+            m[np.arange(3), perm] = signs
+            if np.linalg.det(m) > 0:
+                mats.append(m)
+    return torch.tensor(np.array(mats), dtype=dtype)
+
+
+def start_rotations(n_random: int, seed: int = 0, dtype=torch.float64) -> tuple[Tensor, Tensor]:
+    """-> (cube group (24, 3, 3), ``n_random`` fixed random rotations (n_random, 3, 3))."""
+    gen = torch.Generator().manual_seed(int(seed))
+    rand = roma.random_rotmat(int(n_random), generator=gen, dtype=dtype) if n_random else \
+        torch.zeros(0, 3, 3, dtype=dtype)
+    return cube_rotations(dtype), rand
+
+
+def principal_axes(points: Tensor) -> Tensor:
+    """Principal axes of model points (B, M, 3) as the columns of a rotation -> (B, 3, 3)."""
+    centred = points - points.mean(-2, keepdim=True)
+    _, _, vt = torch.linalg.svd(centred, full_matrices=False)
+    axes = vt.transpose(-1, -2)
+    return axes * torch.sign(torch.linalg.det(axes)).view(-1, 1, 1)
+
+
+def seed_hypotheses(R: Tensor, t: Tensor, centre: Tensor, axes: Tensor, cube: Tensor,
+                    rand: Tensor) -> tuple[Tensor, Tensor]:
+    """Hypotheses ``R S``, translated so that the model point ``centre`` stays put.
+
+    R (B, 3, 3), t (B, 3), centre (B, 3) model frame, axes (B, 3, 3) principal axes, cube
+    (G, 3, 3) (applied in the principal-axes frame), rand (Q, 3, 3) -> (R (B, H, 3, 3),
+    t (B, H, 3)), H = G + Q; hypothesis 0 is the input pose when cube[0] is the identity.
+    """
+    B = R.shape[0]
+    S_cube = axes.unsqueeze(1) @ cube.unsqueeze(0) @ axes.transpose(-1, -2).unsqueeze(1)
+    S = torch.cat([S_cube, rand.unsqueeze(0).expand(B, -1, -1, -1)], 1)       # (B, H, 3, 3)
+    Rh = R.unsqueeze(1) @ S
+    c = centre.view(B, 1, 3, 1)
+    th = t.unsqueeze(1) + (R.unsqueeze(1) @ (c - S @ c)).squeeze(-1)
+    return Rh, th
+
+
+# --------------------------------------------------------------------------- verification
+def observed_colours(rgb: Tensor, choose: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+    """Colours of the scene points: normalised crops rgb (B, 3, S, S), choose (B, N), the
+    normalisation's mean / std (3,) -> (B, N, 3) in [0, 1]."""
+    B = rgb.shape[0]
+    flat = rgb.flatten(2).transpose(1, 2)                                      # (B, S*S, 3)
+    picked = torch.gather(flat, 1, choose.unsqueeze(-1).expand(-1, -1, 3))
+    return (picked * std.to(rgb) + mean.to(rgb)).clamp(0, 1).view(B, -1, 3)
+
+
+def weighted_correlation(a: Tensor, b: Tensor, w: Tensor) -> Tensor:
+    """Per-channel weighted Pearson correlation averaged over channels: a, b (..., N, 3),
+    w (..., N) >= 0 -> (...,); 0 where a side has no variance or no weight."""
+    wn = w / w.sum(-1, keepdim=True).clamp_min(1e-12)
+    wn = wn.unsqueeze(-1)
+    a = a - (wn * a).sum(-2, keepdim=True)
+    b = b - (wn * b).sum(-2, keepdim=True)
+    cov = (wn * a * b).sum(-2)
+    var = ((wn * a * a).sum(-2) * (wn * b * b).sum(-2)).sqrt()
+    corr = torch.where(var > 1e-12, cov / var.clamp_min(1e-12), torch.zeros_like(cov))
+    return corr.mean(-1)
+
+
+def colour_features(rgb: Tensor) -> Tensor:
+    """(..., 3) colours in [0, 1] -> (..., 3) chromaticity r / (r + g + b), g / (r + g + b)
+    and intensity (r + g + b) / 3."""
+    total = rgb.sum(-1, keepdim=True)
+    return torch.cat([rgb[..., :2] / total.clamp_min(1e-3), total / 3], -1)
+
+
+def eroded_depth(depth_roi: Tensor, size: int) -> Tensor:
+    """Minimum of the valid depths over ``size`` x ``size`` windows: (B, S, S) -> (B, S, S),
+    0 where the window has no valid depth."""
+    if size <= 1:
+        return depth_roi
+    big = torch.finfo(depth_roi.dtype).max
+    d = torch.where(depth_roi > 0, depth_roi, torch.full_like(depth_roi, big))
+    out = -F.max_pool2d(-d.unsqueeze(1), size, 1, size // 2).squeeze(1)
+    return torch.where(out < big, out, torch.zeros_like(out))
+
+
+def free_space_violation(X: Tensor, depth: Tensor, K: Tensor, box: Tensor,
+                         margin: float) -> Tensor:
+    """Fraction of posed model points seen in front of the observed depth.
+
+    X (B, H, M, 3) camera-frame model points, depth (B, S, S) the crop's (eroded) depth,
+    K (B, 3, 3), box (B, 4) the crop's [x0, y0, x1, y1] in the image -> (B, H), the
+    fraction of the M points that project into the crop onto a valid depth ``z_obs`` with
+    ``z < z_obs - margin``.
+    """
+    B, S = depth.shape[0], depth.shape[-1]
+    z = X[..., 2].clamp_min(1e-4)
+    K = K.to(X.dtype).view(B, 1, 1, 3, 3)
+    u = K[..., 0, 0] * X[..., 0] / z + K[..., 0, 2]
+    v = K[..., 1, 1] * X[..., 1] / z + K[..., 1, 2]
+    box = box.to(X.dtype).view(B, 1, 1, 4)
+    scale = S / (box[..., 2] - box[..., 0])
+    cu = torch.floor((u - box[..., 0] + 0.5) * scale).long()
+    cv = torch.floor((v - box[..., 1] + 0.5) * scale).long()
+    inside = (cu >= 0) & (cu < S) & (cv >= 0) & (cv < S) & (X[..., 2] > 0)
+    flat = (cv.clamp(0, S - 1) * S + cu.clamp(0, S - 1)).view(B, -1)
+    z_obs = torch.gather(depth.to(X.dtype).view(B, -1), 1, flat).view_as(z)
+    viol = inside & (z_obs > 0) & (X[..., 2] < z_obs - margin)
+    return viol.to(X.dtype).mean(-1)
+
+
+class SurfaceIndex:
+    """Nearest dense surface sample (and its colour) of each object, one cKDTree per object.
+
+    ``surfaces``: {obj_id: (points (D, 3) metres, colours (D, 3) uint8 or None)}.
+    """
+
+    def __init__(self, surfaces: dict):
+        self.trees, self.colours = {}, {}
+        for obj_id, (pts, cols) in surfaces.items():
+            self.trees[int(obj_id)] = cKDTree(np.asarray(pts, np.float64))
+            self.colours[int(obj_id)] = None if cols is None else \
+                np.asarray(cols, np.float32) / 255.0
+
+    def query(self, obj_ids, points: Tensor) -> tuple[Tensor, Tensor | None]:
+        """obj_ids (B,), points (B, ..., 3) model frame -> (distances (B, ...), colours
+        (B, ..., 3) in [0, 1], or None when an object has no colours)."""
+        pts = points.detach().cpu().double().numpy()
+        ds, cs = [], []
+        for b, obj_id in enumerate(int(i) for i in obj_ids):
+            d, i = self.trees[obj_id].query(pts[b].reshape(-1, 3))
+            ds.append(d.reshape(pts.shape[1:-1]))
+            col = self.colours[obj_id]
+            cs.append(None if col is None else col[i].reshape(*pts.shape[1:-1], 3))
+        dist = torch.tensor(np.stack(ds), dtype=points.dtype, device=points.device)
+        if any(c is None for c in cs):
+            return dist, None
+        return dist, torch.tensor(np.stack(cs), dtype=points.dtype, device=points.device)
+
+
+def verify(R: Tensor, t: Tensor, obj_ids, scene: Tensor, colours: Tensor, model_points: Tensor,
+           surfaces: SurfaceIndex, depth: Tensor, K: Tensor, box: Tensor,
+           cfg: MultiStartConfig) -> dict[str, Tensor]:
+    """Scores of hypotheses: R (B, H, 3, 3), t (B, H, 3), scene (B, N, 3) camera frame,
+    colours (B, N, 3) in [0, 1], model_points (B, M, 3), depth (B, S, S) eroded crop depth,
+    K (B, 3, 3), box (B, 4) -> {"score", "geometry", "colour", "free_space"} each (B, H)."""
+    q = (scene.unsqueeze(1) - t.unsqueeze(2)) @ R                               # model frame
+    d, model_col = surfaces.query(obj_ids, q)                                   # (B, H, N)
+    geometry = (d > cfg.inlier_distance).to(d.dtype).mean(-1)
+    if model_col is None:
+        colour = torch.zeros_like(geometry)
+    else:
+        observed = colour_features(colours).unsqueeze(1).expand_as(model_col)
+        colour = weighted_correlation(observed, colour_features(model_col),
+                                      (d < cfg.colour_distance).to(d.dtype))
+    X = model_points.unsqueeze(1) @ R.transpose(-1, -2) + t.unsqueeze(2)        # (B, H, M, 3)
+    free = free_space_violation(X, depth, K, box, cfg.free_space_margin)
+    score = (cfg.colour_weight * colour - cfg.geometry_weight * geometry
+             - cfg.free_space_weight * free)
+    return {"score": score, "geometry": geometry, "colour": colour, "free_space": free}
+
+
+def _take(x: Tensor, index: Tensor) -> Tensor:
+    """x (B, H, ...) at index (B, k) -> (B, k, ...)."""
+    shape = index.shape + (1,) * (x.dim() - 2)
+    return torch.gather(x, 1, index.view(shape).expand(*index.shape, *x.shape[2:]))
+
+
+def multi_start_icp(R: Tensor, t: Tensor, obj_ids, scene: Tensor, colours: Tensor,
+                    model_points: Tensor, centre: Tensor, surfaces: SurfaceIndex, depth_roi: Tensor,
+                    K: Tensor, box: Tensor, cfg: MultiStartConfig | None = None,
+                    icp_options: dict | None = None,
+                    dense_points: Tensor | None = None) -> tuple[Tensor, Tensor, dict]:
+    """The best-verified pose among ICP runs from many starts (see the module docstring).
+
+    R (B, 3, 3), t (B, 3) initial model -> camera poses; obj_ids (B,); scene (B, N, 3)
+    camera-frame points, colours (B, N, 3) their colours in [0, 1]; model_points (B, M, 3)
+    and centre (B, 3) model frame; surfaces the objects' :class:`SurfaceIndex`; depth_roi
+    (B, S, S) the depth of the boxes ``box`` (B, 4) [x0, y0, x1, y1] (0 = missing), K
+    (B, 3, 3); ``icp_options``: the
+    final ICP's keyword arguments (iterations, max_distance, min_distance, trim) ->
+    (R, t, info) with info ``{"hypotheses": H, "chosen": (B,) hypothesis index,
+    "score", "geometry", "colour", "free_space": (B,) of the chosen pose}``.
+    """
+    cfg = cfg or MultiStartConfig()
+    icp_options = dict(icp_options or {})
+    dtype = torch.float64
+    R, t, scene, model_points = R.to(dtype), t.to(dtype), scene.to(dtype), model_points.to(dtype)
+    B, N = scene.shape[:2]
+    cube, rand = start_rotations(cfg.n_random, cfg.seed, dtype)
+    Rh, th = seed_hypotheses(R, t, centre.to(dtype), principal_axes(model_points), cube, rand)
+    H = Rh.shape[1]
+
+    def rep(x: Tensor, k: int) -> Tensor:
+        return x.unsqueeze(1).expand(B, k, *x.shape[1:]).reshape(B * k, *x.shape[1:])
+
+    ns, ms = min(N, cfg.coarse_points), min(model_points.shape[1], cfg.coarse_model_points)
+    Rc, tc, _ = icp(Rh.reshape(-1, 3, 3), th.reshape(-1, 3), rep(model_points[:, :ms], H),
+                    rep(scene[:, :ns], H), iterations=cfg.coarse_iterations,
+                    max_distance=cfg.max_distance,
+                    min_distance=icp_options.get("min_distance", 0.005), backend="cdist")
+    Rc, tc = Rc.view(B, H, 3, 3), tc.view(B, H, 3)
+    depth = eroded_depth(depth_roi.to(dtype), cfg.erode)
+    coarse = verify(Rc, tc, obj_ids, scene, colours.to(dtype), model_points, surfaces, depth, K,
+                    box, cfg)
+    k = min(cfg.top, H)
+    best = coarse["score"].topk(k, dim=1).indices                               # (B, k)
+    Rk, tk = _take(Rc, best), _take(tc, best)
+    fine_model = model_points if dense_points is None else dense_points.to(dtype)
+    Rf, tf, _ = icp(Rk.reshape(-1, 3, 3), tk.reshape(-1, 3), rep(fine_model, k),
+                    rep(scene, k), **icp_options)
+    Rf, tf = Rf.view(B, k, 3, 3), tf.view(B, k, 3)
+    fine = verify(Rf, tf, obj_ids, scene, colours.to(dtype), model_points, surfaces, depth, K,
+                  box, cfg)
+    pick = fine["score"].argmax(1)                                              # (B,)
+    rows = torch.arange(B)
+    info = {"hypotheses": H, "chosen": best[rows, pick]}
+    info.update({key: v[rows, pick] for key, v in fine.items()})
+    return Rf[rows, pick], tf[rows, pick], info
