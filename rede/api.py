@@ -174,7 +174,8 @@ class Inference:
     ``solver``: the pose solver's :class:`PoseEstimate`; ``refined``: ``(R, t)`` after the
     refiner (None when it did not run); ``final``: the returned estimate, the solver's with
     ``R``, ``t`` replaced by those after the refiner and ICP; ``icp_info``: :func:`rede.icp.icp`'s
-    info dict (None when ICP did not run).
+    info dict, or :func:`rede.multistart.multi_start_icp`'s with ``settings.multi_start``
+    (None when neither ran).
     """
     outputs: dict
     solver: PoseEstimate
