@@ -294,6 +294,9 @@ def run(args: argparse.Namespace) -> int:
     finally:
         env.close()
     rep = summarize(episodes, picks, args.pose_source, args.robot)
+    rep["settings"] = {"objects": args.objects, "seed": args.seed, "episodes": args.episodes,
+                       "ckpt": None if args.ckpt is None else str(args.ckpt),
+                       "icp": bool(args.icp), "multi_start": bool(args.multi_start)}
     print(format_report(rep))
     if args.json is not None:
         write_json(rep, args.json)
