@@ -16,12 +16,12 @@ import numpy as np
 
 from datagen import bop
 from datagen.models import MODEL_FRAMES, model_transform
+from sim.bullet import PhysicsConfig
 from sim.camera import CameraConfig, CameraIntrinsics, sample_camera_poses
 from sim.config import ConfigError
 from sim.noise import DepthNoiseConfig, apply_depth_noise
 from sim.objects import ObjectSpec
 from sim.render import RenderConfig
-from sim.bullet import PhysicsConfig
 from sim.scene import SceneConfig, generate_scene
 
 #: Constraint-solver iterations when settling datagen scenes: 20 instead of the simulator's 50

@@ -397,6 +397,21 @@ class PoseEstimator:
             info = {**info, "rows": rows}
         return R, t, refined, info
 
+    def _build_surfaces(self) -> None:
+        """Once: the objects' :class:`rede.multistart.SurfaceIndex` (dense surface samples
+        and colours; the model points where a table has none) and, when every object has
+        surface samples, their (n_objects, D, 3) stack for the final ICP."""
+        from rede import multistart
+
+        objs = [self.objects[i] for i in self.obj_ids]
+        self._surfaces = multistart.SurfaceIndex({
+            o.obj_id: (o.model_points if o.surface_points is None else o.surface_points,
+                       o.surface_colors) for o in objs})
+        if all(o.surface_points is not None for o in objs):
+            D = min(len(o.surface_points) for o in objs)
+            self._dense = torch.tensor(np.stack([o.surface_points[:D] for o in objs]),
+                                       device=self.device)
+
     def _multi_start(self, idx: Tensor, rows: Tensor, points: Tensor, R: Tensor, t: Tensor,
                      batch: dict | None):
         """:func:`rede.multistart.multi_start_icp` of batch rows ``rows``."""
@@ -408,13 +423,8 @@ class PoseEstimator:
         if missing:
             raise InputError(f"multi-start ICP needs the batch keys {list(need)}; missing "
                              f"{missing} (crops from rede.data.crop_and_sample have them)")
-        if getattr(self, "_surfaces", None) is None:
-            self._surfaces = multistart.SurfaceIndex({
-                i: (o.model_points if o.surface_points is None else o.surface_points,
-                    o.surface_colors) for i, o in self.objects.items()})
-            dense = [self.objects[i].surface_points for i in self.obj_ids]
-            self._dense = None if any(d is None for d in dense) else torch.tensor(
-                np.stack([d[:min(len(x) for x in dense)] for d in dense]), device=self.device)
+        if self._surfaces is None:
+            self._build_surfaces()
         s, dev = self.settings, self.device
         take = lambda k: torch.as_tensor(batch[k]).to(dev)[rows]
         colours = multistart.observed_colours(take("rgb").float(), take("choose"),

@@ -44,6 +44,7 @@ import torch.nn.functional as F
 from scipy.spatial import cKDTree
 from torch import Tensor
 
+from rede.geometry import inverse_transform_points, transform_points
 from rede.icp import icp
 from sim.config import ConfigError
 
@@ -239,7 +240,7 @@ def verify(R: Tensor, t: Tensor, obj_ids, scene: Tensor, colours: Tensor, model_
     """Scores of hypotheses: R (B, H, 3, 3), t (B, H, 3), scene (B, N, 3) camera frame,
     colours (B, N, 3) in [0, 1], model_points (B, M, 3), depth (B, S, S) eroded crop depth,
     K (B, 3, 3), box (B, 4) -> {"score", "geometry", "colour", "free_space"} each (B, H)."""
-    q = (scene.unsqueeze(1) - t.unsqueeze(2)) @ R                               # model frame
+    q = inverse_transform_points(R, t, scene.unsqueeze(1))                     # model frame
     d, model_col = surfaces.query(obj_ids, q)                                   # (B, H, N)
     geometry = (d > cfg.inlier_distance).to(d.dtype).mean(-1)
     if model_col is None:
@@ -248,7 +249,7 @@ def verify(R: Tensor, t: Tensor, obj_ids, scene: Tensor, colours: Tensor, model_
         observed = colour_features(colours).unsqueeze(1).expand_as(model_col)
         colour = weighted_correlation(observed, colour_features(model_col),
                                       (d < cfg.colour_distance).to(d.dtype))
-    X = model_points.unsqueeze(1) @ R.transpose(-1, -2) + t.unsqueeze(2)        # (B, H, M, 3)
+    X = transform_points(R, t, model_points.unsqueeze(1))                       # (B, H, M, 3)
     free = free_space_violation(X, depth, K, box, cfg.free_space_margin)
     score = (cfg.colour_weight * colour - cfg.geometry_weight * geometry
              - cfg.free_space_weight * free)
@@ -281,6 +282,7 @@ def multi_start_icp(R: Tensor, t: Tensor, obj_ids, scene: Tensor, colours: Tenso
     icp_options = dict(icp_options or {})
     dtype = torch.float64
     R, t, scene, model_points = R.to(dtype), t.to(dtype), scene.to(dtype), model_points.to(dtype)
+    colours = colours.to(dtype)
     B, N = scene.shape[:2]
     cube, rand = start_rotations(cfg.n_random, cfg.seed, dtype)
     Rh, th = seed_hypotheses(R, t, centre.to(dtype), principal_axes(model_points), cube, rand)
@@ -296,8 +298,7 @@ def multi_start_icp(R: Tensor, t: Tensor, obj_ids, scene: Tensor, colours: Tenso
                     min_distance=icp_options.get("min_distance", 0.005), backend="cdist")
     Rc, tc = Rc.view(B, H, 3, 3), tc.view(B, H, 3)
     depth = eroded_depth(depth_roi.to(dtype), cfg.erode)
-    coarse = verify(Rc, tc, obj_ids, scene, colours.to(dtype), model_points, surfaces, depth, K,
-                    box, cfg)
+    coarse = verify(Rc, tc, obj_ids, scene, colours, model_points, surfaces, depth, K, box, cfg)
     k = min(cfg.top, H)
     best = coarse["score"].topk(k, dim=1).indices                               # (B, k)
     Rk, tk = _take(Rc, best), _take(tc, best)
@@ -305,8 +306,7 @@ def multi_start_icp(R: Tensor, t: Tensor, obj_ids, scene: Tensor, colours: Tenso
     Rf, tf, _ = icp(Rk.reshape(-1, 3, 3), tk.reshape(-1, 3), rep(fine_model, k),
                     rep(scene, k), **icp_options)
     Rf, tf = Rf.view(B, k, 3, 3), tf.view(B, k, 3)
-    fine = verify(Rf, tf, obj_ids, scene, colours.to(dtype), model_points, surfaces, depth, K,
-                  box, cfg)
+    fine = verify(Rf, tf, obj_ids, scene, colours, model_points, surfaces, depth, K, box, cfg)
     pick = fine["score"].argmax(1)                                              # (B,)
     rows = torch.arange(B)
     info = {"hypotheses": H, "chosen": best[rows, pick]}

@@ -134,8 +134,8 @@ def from_dict(cls: type[T], data: dict, where: str = "config") -> T:
         if dataclasses.is_dataclass(tp) and isinstance(value, dict):
             base = _field_default(cls, key)
             if dataclasses.is_dataclass(base) and type(base) is tp:
-                unknown = set(value) - {f.name for f in dataclasses.fields(tp)}
-                if not unknown:
+                # unknown keys: left to the nested from_dict, which names them
+                if set(value) <= {f.name for f in dataclasses.fields(tp)}:
                     value = _overlay(base, value)
             value = from_dict(tp, value, f"{where}.{key}")
         elif typing.get_origin(tp) is tuple and isinstance(value, (list, tuple)):

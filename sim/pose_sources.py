@@ -242,13 +242,13 @@ def check_checkpoint_objects(estimator, objects, tolerance: float = 0.15) -> Non
     """PoseSourceError when an env object and the checkpoint's object of the same id differ
     in size by more than ``tolerance`` (relative diameter): a checkpoint trained on other
     objects (YCB ids on the procedural set, say) would estimate poses of the wrong models."""
-    from sim.objects import mesh_diameter, sample_surface_points
+    from sim.objects import load_mesh, mesh_diameter
 
     bad = []
     for spec in objects or []:
         if spec.obj_id not in estimator.obj_ids:
             continue
-        d_env = mesh_diameter(sample_surface_points(spec, 2000))
+        d_env = mesh_diameter(load_mesh(spec).vertices)
         d_ckpt = float(estimator.objects[spec.obj_id].diameter)
         if abs(d_env - d_ckpt) > tolerance * d_ckpt:
             bad.append(f"{spec.name} (id {spec.obj_id}): {100 * d_env:.1f} cm here, "
