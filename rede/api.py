@@ -216,9 +216,16 @@ class PoseEstimator:
             raise ConfigError("refinement asked for, but the estimator has no refiner (train "
                               "one with `rede train-refiner`, or pass --no-refine)")
         self.settings = settings
+        from rede.multistart import MultiStartConfig
+
+        #: Hypotheses and verification weights of ``settings.multi_start``.
+        self.multi_start_cfg = MultiStartConfig()
+        self._surfaces, self._dense = None, None
         cfg = data_cfg or DataConfig()
         if min_valid_points is not None:
             cfg = dataclasses.replace(cfg, min_valid_points=int(min_valid_points))
+        if settings.multi_start:          # crops also carry the points verification scores
+            cfg = dataclasses.replace(cfg, verify_points=self.multi_start_cfg.verify_points)
         self.data_cfg = cfg
         ids = objects.obj_ids
         M = min(len(objects[i].model_points) for i in ids)
@@ -229,11 +236,6 @@ class PoseEstimator:
         self._r0 = torch.tensor([sampling_residual(objects[i].model_points[:M]) for i in ids],
                                 device=self.device)
         self._index = {i: objects.index_of(i) for i in ids}
-        from rede.multistart import MultiStartConfig
-
-        #: Hypotheses and verification weights of ``settings.multi_start``.
-        self.multi_start_cfg = MultiStartConfig()
-        self._surfaces, self._dense = None, None
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu",
@@ -430,13 +432,17 @@ class PoseEstimator:
         colours = multistart.observed_colours(take("rgb").float(), take("choose"),
                                               torch.tensor(IMAGENET_MEAN), torch.tensor(IMAGENET_STD))
         obj_ids = [self.obj_ids[int(i)] for i in idx[rows]]
+        verify = {}
+        if "verify_points" in batch and "verify_colours" in batch:
+            verify = {"verify_scene": take("verify_points").double(),
+                      "verify_colours": take("verify_colours").double() / 255.0}
         return multistart.multi_start_icp(
             R[rows].double(), t[rows].double(), obj_ids, points[rows], colours,
             self._mp[idx[rows]], self._kps[idx[rows], -1], self._surfaces, take("depth_roi"),
             take("K"), take("depth_box"), self.multi_start_cfg,
             dict(iterations=s.icp_iterations, max_distance=s.icp_max_distance,
                  min_distance=s.icp_min_distance, trim=s.icp_trim),
-            None if self._dense is None else self._dense[idx[rows]])
+            None if self._dense is None else self._dense[idx[rows]], **verify)
 
     def model_points(self, obj_id: Tensor) -> Tensor:
         """(B,) obj_ids -> (B, M, 3) model points (model frame, metres) on the device."""
@@ -494,7 +500,9 @@ class PoseEstimator:
                  "depth_roi": torch.from_numpy(np.stack([c["depth_roi"] for c in crops])),
                  "depth_box": torch.from_numpy(np.stack([c["depth_box"] for c in crops])),
                  "K": torch.from_numpy(np.repeat(K[None].astype(np.float32), len(crops), 0)),
-                 "obj_id": torch.tensor(ids, dtype=torch.long)}
+                 "obj_id": torch.tensor(ids, dtype=torch.long),
+                 **{k: torch.from_numpy(np.stack([c[k] for c in crops]))
+                    for k in ("verify_points", "verify_colours") if k in crops[0]}}
         est = self.estimate_batch(batch)
         score = self.score(batch, est)
         R = est.R.detach().cpu().double().numpy()

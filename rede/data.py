@@ -78,6 +78,9 @@ class DataConfig:
         "help": "model surface points per object (loss / residuals)"})
     n_fps_keypoints: int = field(default=8, metadata={
         "help": "farthest-point keypoints per object (the box centre is added)"})
+    verify_points: int = field(default=0, metadata={
+        "help": "also sample this many mask points with full-resolution colours "
+                "(verify_points / verify_colours: rede.multistart's verification); 0: none"})
     # typing.Optional, not "| None": sim.config's CLI helper only recognises typing.Union
     obj_ids: Optional[tuple[int, ...]] = field(default=None, metadata={
         "help": "use only these object ids (default: all models)"})
@@ -88,6 +91,8 @@ class DataConfig:
         for name in ("num_points", "n_model_points"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.verify_points < 0:
+            raise ConfigError(f"verify_points must be >= 0, got {self.verify_points}")
         if self.crop_size < 8:
             raise ConfigError(f"crop_size must be >= 8, got {self.crop_size}")
         if self.crop_scale < 1.0 or self.crop_margin < 0:
@@ -188,12 +193,12 @@ def crop_and_sample(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: np.
     rgb_r, depth_r, mask_r = extract_roi(rgb, box), extract_roi(depth, box), extract_roi(mask, box)
     if augment is not None:
         rgb_r, depth_r, mask_r = augment_roi(rgb_r, depth_r, mask_r, rng, augment)
-    vs, us = np.nonzero(mask_r & valid_depth(depth_r))
-    n_valid = len(us)
+    vs_all, us_all = np.nonzero(mask_r & valid_depth(depth_r))
+    n_valid = len(us_all)
     if n_valid < max(MIN_POINTS, cfg.min_valid_points):
         return None
     sel = sample_indices(n_valid, cfg.num_points, rng)
-    us, vs = us[sel], vs[sel]
+    us, vs = us_all[sel], vs_all[sel]
     z = depth_r[vs, us]
     if augment is not None and augment.depth_noise_std > 0:
         z = add_depth_noise(z, rng, augment.depth_noise_std)
@@ -211,8 +216,15 @@ def crop_and_sample(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: np.
     depth_s = cv2.resize(np.ascontiguousarray(extract_roi(depth, depth_box), np.float32), (S, S),
                          interpolation=cv2.INTER_NEAREST)
     depth_s[~valid_depth(depth_s)] = 0.0
-    return {"rgb": normalize_rgb(crop), "points": points, "choose": cv * S + cu,
-            "box": box, "depth_roi": depth_s, "depth_box": depth_box, "n_valid": n_valid}
+    out = {"rgb": normalize_rgb(crop), "points": points, "choose": cv * S + cu,
+           "box": box, "depth_roi": depth_s, "depth_box": depth_box, "n_valid": n_valid}
+    if cfg.verify_points > 0:
+        sel = sample_indices(n_valid, cfg.verify_points, rng)
+        vu, vv = us_all[sel], vs_all[sel]
+        out["verify_points"] = backproject(vu + box[0], vv + box[1], depth_r[vv, vu],
+                                           K).astype(np.float32)
+        out["verify_colours"] = np.ascontiguousarray(rgb_r[vv, vu, :3], np.uint8)
+    return out
 
 
 def keypoint_targets(points: np.ndarray, R: np.ndarray, t: np.ndarray,
@@ -380,6 +392,7 @@ class PoseDataset(Dataset):
             "depth_roi": torch.from_numpy(s["depth_roi"]),
             "depth_box": torch.from_numpy(s["depth_box"]),
             "n_valid": torch.tensor(s["n_valid"], dtype=torch.int64),
+            **{k: torch.from_numpy(s[k]) for k in ("verify_points", "verify_colours") if k in s},
         }
 
 

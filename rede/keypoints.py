@@ -27,7 +27,7 @@ from datagen import bop
 log = logging.getLogger(__name__)
 
 #: Bump when the cached content or its computation changes.
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 CACHE_DIRNAME = ".rede_cache"
 #: Surface samples the keypoints are chosen from (model points are a prefix of them).
 N_DENSE = 4096
@@ -74,13 +74,15 @@ def model_keypoints(model_points: np.ndarray, n_fps: int = 8, seed: int = 0) -> 
 
 
 def sample_model_points(model, n: int, seed: int = 0, *, faces: np.ndarray | None = None,
-                        scale: float | None = None) -> np.ndarray:
+                        scale: float | None = None, return_faces: bool = False):
     """``n`` area-uniform samples of a mesh surface -> (n, 3) float64.
 
     ``model``: a :func:`datagen.bop.load_ply` dict (BOP models are in mm: ``scale``
     defaults to 0.001, so the result is in metres), a ``trimesh.Trimesh``, or vertices
     (V, 3) with ``faces`` (F, 3) (``scale`` defaults to 1 for both).  A model without faces
     (a point cloud) is sampled from its vertices.  Deterministic given ``seed``.
+    ``return_faces``: also return each sample's face index (n,) (-1 when sampled from
+    vertices), for :func:`texture_colors_at`.
     """
     import trimesh
 
@@ -94,15 +96,51 @@ def sample_model_points(model, n: int, seed: int = 0, *, faces: np.ndarray | Non
     scale = 1.0 if scale is None else float(scale)
     vertices = np.asarray(vertices, np.float64) * scale
     rng = np.random.default_rng(seed)
+    def out(pts, face_index):
+        pts = np.asarray(pts, np.float64)
+        return (pts, np.asarray(face_index, np.int64)) if return_faces else pts
+
     if faces is None or len(faces) == 0:
         if len(vertices) == 0:
             raise ValueError("cannot sample a model with no vertices")
-        return vertices[rng.integers(0, len(vertices), int(n))]
+        return out(vertices[rng.integers(0, len(vertices), int(n))], np.full(int(n), -1))
     mesh = trimesh.Trimesh(vertices, np.asarray(faces), process=False)
     if not mesh.area > 0:
-        return vertices[rng.integers(0, len(vertices), int(n))]
-    pts, _ = trimesh.sample.sample_surface(mesh, int(n), seed=rng)
-    return np.asarray(pts, np.float64)
+        return out(vertices[rng.integers(0, len(vertices), int(n))], np.full(int(n), -1))
+    return out(*trimesh.sample.sample_surface(mesh, int(n), seed=rng))
+
+
+def texture_colors_at(model: dict, texture: np.ndarray, points: np.ndarray,
+                      face_index: np.ndarray) -> np.ndarray | None:
+    """Texture colours of surface samples of a :func:`datagen.bop.load_ply` model (mm):
+    points (P, 3) metres on faces ``face_index`` (P,), texture (H, W, 3) uint8 RGB ->
+    (P, 3) uint8 (the texel at each point's interpolated UV, OBJ convention: v up), or None
+    without UVs or faces."""
+    import trimesh
+
+    uv, faces = model.get("texture_uv"), model.get("faces")
+    if uv is None or faces is None or not len(faces) or (np.asarray(face_index) < 0).any():
+        return None
+    tri = np.asarray(model["pts"], np.float64)[faces[face_index]] / 1000.0       # (P, 3, 3)
+    bary = trimesh.triangles.points_to_barycentric(tri, np.asarray(points, np.float64))
+    bary = np.nan_to_num(bary, nan=1.0 / 3.0)
+    uv_p = (np.asarray(uv, np.float64)[faces[face_index]] * bary[..., None]).sum(1)
+    H, W = texture.shape[:2]
+    rows = np.clip(np.floor((1.0 - uv_p[:, 1] % 1.0) * H).astype(np.int64), 0, H - 1)
+    cols = np.clip(np.floor((uv_p[:, 0] % 1.0) * W).astype(np.int64), 0, W - 1)
+    return np.ascontiguousarray(texture[rows, cols, :3], np.uint8)
+
+
+def load_texture(ply_path: Path, model: dict) -> np.ndarray | None:
+    """The RGB texture (H, W, 3) uint8 a BOP model names (``comment TextureFile``, beside
+    the PLY), or None when it names none or the file is missing or unreadable."""
+    import cv2
+
+    name = model.get("texture_file")
+    if not name:
+        return None
+    img = cv2.imread(str(Path(ply_path).parent / name), cv2.IMREAD_COLOR)
+    return None if img is None else np.ascontiguousarray(img[..., ::-1])
 
 
 # --------------------------------------------------------------------------- object table
@@ -173,14 +211,20 @@ def vertex_colors_at(model: dict, points: np.ndarray) -> np.ndarray | None:
 
 
 def compute_object_info(obj_id: int, ply: dict, entry: dict, n_model_points: int = 500,
-                        n_fps: int = 8, seed: int = 0) -> ObjectInfo:
-    """An :class:`ObjectInfo` from a loaded PLY (mm) and its ``models_info`` entry (mm)."""
-    dense = sample_model_points(ply, max(N_DENSE, n_model_points), seed)
+                        n_fps: int = 8, seed: int = 0, texture: np.ndarray | None = None
+                        ) -> ObjectInfo:
+    """An :class:`ObjectInfo` from a loaded PLY (mm) and its ``models_info`` entry (mm).
+    Surface colours come from ``texture`` (H, W, 3) uint8 (:func:`load_texture`) when the
+    model has UVs, else from its vertex colours."""
+    dense, face_index = sample_model_points(ply, max(N_DENSE, n_model_points), seed,
+                                            return_faces=True)
     kps = model_keypoints(dense, n_fps, seed)
     diameter = float(entry["diameter"]) / 1000.0 if "diameter" in entry else \
         bop.model_info(ply["pts"])["diameter"] / 1000.0
     disc, cont = _symmetries(entry)
-    colors = vertex_colors_at(ply, dense)
+    colors = None if texture is None else texture_colors_at(ply, texture, dense, face_index)
+    if colors is None:
+        colors = vertex_colors_at(ply, dense)
     return ObjectInfo(obj_id=int(obj_id), model_points=dense[:n_model_points].astype(np.float32),
                       keypoints=kps.astype(np.float32), diameter=diameter,
                       symmetric=bool(len(disc) or len(cont)), sym_discrete=disc, sym_continuous=cont,
@@ -217,6 +261,11 @@ def _cached_object_info(obj_id: int, ply_path: str, ply_stat: tuple, entry_json:
     """
     path = Path(ply_path)
     raw = path.read_bytes()
+    header = raw[:raw.find(b"end_header")].decode("ascii", "replace").split()
+    for i, tok in enumerate(header[:-2]):           # the texture's content keys it too
+        if tok == "comment" and header[i + 1] == "TextureFile":
+            tex = path.parent / header[i + 2]
+            raw += tex.read_bytes() if tex.is_file() else b""
     key = hashlib.sha1(raw + entry_json.encode()
                        + f"|v{CACHE_VERSION}|{n_model_points}|{n_fps}|{seed}|{N_DENSE}".encode())
     cache = path.parent / CACHE_DIRNAME / f"{path.stem}_{key.hexdigest()[:16]}.npz"
@@ -225,8 +274,9 @@ def _cached_object_info(obj_id: int, ply_path: str, ply_stat: tuple, entry_json:
             return _frozen(_from_npz(cache))
         except Exception as e:  # corrupt cache: recompute and overwrite
             log.warning("ignoring unreadable object cache %s (%s)", cache, e)
-    info = compute_object_info(obj_id, bop.load_ply(path), json.loads(entry_json),
-                               n_model_points, n_fps, seed)
+    ply = bop.load_ply(path)
+    info = compute_object_info(obj_id, ply, json.loads(entry_json), n_model_points, n_fps, seed,
+                               load_texture(path, ply))
     try:
         cache.parent.mkdir(exist_ok=True)
         bop.atomic_write_bytes(cache, _to_npz(info))

@@ -26,8 +26,20 @@ some tens of degrees).  When the network's rotation is far off but its translati
      pixels) so that silhouette edges do not count;
 
 4. refines the ``top`` best hypotheses with the full ICP (on a dense model sample when one is
-   given: the final accuracy is bounded by the model's point spacing) and keeps the
-   best-verified one.
+   given: the final accuracy is bounded by the model's point spacing), then with
+   ``colour_icp_iterations`` of coloured ICP (:func:`coloured_icp`: correspondences nearest
+   in position and colour, so that the texture turns a can about its axis, which shape
+   alone leaves free), and keeps the best-verified one.
+
+Verification and coloured ICP score ``verify_points`` mask points with full-resolution
+colours when the crops carry them (:class:`rede.data.DataConfig` ``verify_points``; the
+estimator asks for them when multi-start is on), else the network's scene points with
+colours from the resized crop.  Model colours come from the texture at the dense surface
+samples (:func:`rede.keypoints.texture_colors_at`).  On 300 validation samples of the
+shipped model, full-resolution points and coloured ICP took ADD(-S) AUC from 74.7 to 76.3.
+(on the test split, 77.2 to 79.7).  The search, not the score, limits it: in 30 of the 34
+failures among 96 validation samples the true pose (after ICP) scored higher than the chosen
+one.
 
 Everything is batched over objects ``B`` and hypotheses ``H``; costs ~``B * H * coarse
 points * coarse model points`` distances per coarse iteration.
@@ -44,6 +56,7 @@ import torch.nn.functional as F
 from scipy.spatial import cKDTree
 from torch import Tensor
 
+from rede.doe import kabsch
 from rede.geometry import inverse_transform_points, transform_points
 from rede.icp import icp
 from sim.config import ConfigError
@@ -64,6 +77,15 @@ class MultiStartConfig:
         "help": "coarse ICP rejection distance at the first iteration, metres"})
     top: int = field(default=8, metadata={
         "help": "best-verified hypotheses refined with the full ICP"})
+    verify_points: int = field(default=1024, metadata={
+        "help": "mask points (full-resolution colours) that verification and coloured ICP "
+                "use; the estimator asks its crops for them (rede.data.DataConfig)"})
+    colour_icp_iterations: int = field(default=10, metadata={
+        "help": "iterations of coloured ICP (coloured_icp) on the refined hypotheses; 0: off"})
+    colour_icp_weight: float = field(default=0.05, metadata={
+        "help": "coloured ICP: metres per unit of colour feature in the joint space"})
+    colour_icp_max_distance: float = field(default=0.01, metadata={
+        "help": "coloured ICP: pairs farther apart than this (metres, 3D) are left out"})
     inlier_distance: float = field(default=0.005, metadata={
         "help": "verification: a scene point this close to the surface is explained, metres"})
     colour_distance: float = field(default=0.01, metadata={
@@ -79,6 +101,12 @@ class MultiStartConfig:
         "help": "weight of the free-space term"})
 
     def __post_init__(self):
+        if self.verify_points < 0 or self.colour_icp_iterations < 0:
+            raise ConfigError(f"multi-start: verify_points and colour_icp_iterations must be "
+                              f">= 0, got {self.verify_points}, {self.colour_icp_iterations}")
+        if not (self.colour_icp_weight >= 0 and self.colour_icp_max_distance > 0):
+            raise ConfigError("multi-start: need colour_icp_weight >= 0 and "
+                              "colour_icp_max_distance > 0")
         if self.n_random < 0 or self.top < 1 or self.coarse_iterations < 0:
             raise ConfigError(f"multi-start: need n_random >= 0, top >= 1, coarse_iterations "
                               f">= 0; got {self.n_random}, {self.top}, {self.coarse_iterations}")
@@ -169,6 +197,34 @@ def colour_features(rgb: Tensor) -> Tensor:
     return torch.cat([rgb[..., :2] / total.clamp_min(1e-3), total / 3], -1)
 
 
+def icp_colour_features(rgb: Tensor) -> Tensor:
+    """(..., N, 3) colours in [0, 1] -> (..., N, 3) chromaticity (r, g over r + g + b) and
+    intensity over its mean over N: what a shaded observation and an albedo texture share."""
+    total = rgb.sum(-1, keepdim=True)
+    chroma = rgb[..., :2] / total.clamp_min(1e-3)
+    intensity = total / total.mean(-2, keepdim=True).clamp_min(1e-3)
+    return torch.cat([chroma, 0.25 * intensity], -1)
+
+
+def coloured_icp(R: Tensor, t: Tensor, obj_ids, scene: Tensor, colours: Tensor,
+                 surfaces: "SurfaceIndex", iterations: int, colour_weight: float,
+                 max_distance: float) -> tuple[Tensor, Tensor]:
+    """Point-to-point ICP whose correspondences are nearest in position and colour, so that
+    texture turns an object whose shape alone leaves a rotation free (a can about its axis).
+
+    R (B, H, 3, 3), t (B, H, 3); scene (B, N, 3) camera-frame points, colours (B, N, 3) in
+    [0, 1]; pairs farther apart than ``max_distance`` m are left out -> R, t refined.
+    """
+    B, H = R.shape[:2]
+    feats = icp_colour_features(colours).unsqueeze(1).expand(B, H, *colours.shape[1:])
+    for _ in range(iterations):
+        q = inverse_transform_points(R, t, scene.unsqueeze(1))                 # (B, H, N, 3)
+        matched, d = surfaces.query_coloured(obj_ids, q, feats, colour_weight)
+        w = (d < max_distance).to(R.dtype)
+        R, t = kabsch(matched, scene.unsqueeze(1).expand_as(matched), w)
+    return R, t
+
+
 def eroded_depth(depth_roi: Tensor, size: int) -> Tensor:
     """Minimum of the valid depths over ``size`` x ``size`` windows: (B, S, S) -> (B, S, S),
     0 where the window has no valid depth."""
@@ -212,11 +268,43 @@ class SurfaceIndex:
     """
 
     def __init__(self, surfaces: dict):
-        self.trees, self.colours = {}, {}
+        self.trees, self.colours, self._coloured = {}, {}, {}
         for obj_id, (pts, cols) in surfaces.items():
             self.trees[int(obj_id)] = cKDTree(np.asarray(pts, np.float64))
             self.colours[int(obj_id)] = None if cols is None else \
                 np.asarray(cols, np.float32) / 255.0
+
+    def query_coloured(self, obj_ids, points: Tensor, features: Tensor, weight: float
+                       ) -> tuple[Tensor, Tensor]:
+        """Nearest surface samples in the joint space (x, y, z, ``weight`` * colour features):
+        obj_ids (B,), points (B, ..., 3) model frame, features (B, ..., F) the points'
+        :func:`icp_colour_features` -> (matched points (B, ..., 3), distances (B, ...) in
+        3D, metres).  Objects without colours match on geometry alone."""
+        pts = points.detach().cpu().double().numpy()
+        feat = features.detach().cpu().double().numpy() * weight
+        out, ds = [], []
+        for b, obj_id in enumerate(int(i) for i in obj_ids):
+            tree = self._coloured_tree(obj_id, weight)
+            q = pts[b].reshape(-1, 3)
+            if tree is None:
+                _, i = self.trees[obj_id].query(q)
+            else:
+                _, i = tree.query(np.concatenate([q, feat[b].reshape(len(q), -1)], 1))
+            m = self.trees[obj_id].data[i]
+            out.append(m.reshape(pts.shape[1:]))
+            ds.append(np.linalg.norm(m - q, axis=1).reshape(pts.shape[1:-1]))
+        return (torch.tensor(np.stack(out), dtype=points.dtype, device=points.device),
+                torch.tensor(np.stack(ds), dtype=points.dtype, device=points.device))
+
+    def _coloured_tree(self, obj_id: int, weight: float):
+        col = self.colours[obj_id]
+        if col is None:
+            return None
+        key = (obj_id, float(weight))
+        if key not in self._coloured:
+            f = icp_colour_features(torch.from_numpy(col).double()).numpy()
+            self._coloured[key] = cKDTree(np.concatenate([self.trees[obj_id].data, weight * f], 1))
+        return self._coloured[key]
 
     def query(self, obj_ids, points: Tensor) -> tuple[Tensor, Tensor | None]:
         """obj_ids (B,), points (B, ..., 3) model frame -> (distances (B, ...), colours
@@ -265,8 +353,9 @@ def _take(x: Tensor, index: Tensor) -> Tensor:
 def multi_start_icp(R: Tensor, t: Tensor, obj_ids, scene: Tensor, colours: Tensor,
                     model_points: Tensor, centre: Tensor, surfaces: SurfaceIndex, depth_roi: Tensor,
                     K: Tensor, box: Tensor, cfg: MultiStartConfig | None = None,
-                    icp_options: dict | None = None,
-                    dense_points: Tensor | None = None) -> tuple[Tensor, Tensor, dict]:
+                    icp_options: dict | None = None, dense_points: Tensor | None = None,
+                    verify_scene: Tensor | None = None, verify_colours: Tensor | None = None
+                    ) -> tuple[Tensor, Tensor, dict]:
     """The best-verified pose among ICP runs from many starts (see the module docstring).
 
     R (B, 3, 3), t (B, 3) initial model -> camera poses; obj_ids (B,); scene (B, N, 3)
@@ -274,7 +363,9 @@ def multi_start_icp(R: Tensor, t: Tensor, obj_ids, scene: Tensor, colours: Tenso
     and centre (B, 3) model frame; surfaces the objects' :class:`SurfaceIndex`; depth_roi
     (B, S, S) the depth of the boxes ``box`` (B, 4) [x0, y0, x1, y1] (0 = missing), K
     (B, 3, 3); ``icp_options``: the
-    final ICP's keyword arguments (iterations, max_distance, min_distance, trim) ->
+    final ICP's keyword arguments (iterations, max_distance, min_distance, trim);
+    ``verify_scene`` (B, V, 3) / ``verify_colours`` (B, V, 3) in [0, 1]: other (more, full
+    resolution) observed points that verification scores instead of ``scene`` / ``colours`` ->
     (R, t, info) with info ``{"hypotheses": H, "chosen": (B,) hypothesis index,
     "score", "geometry", "colour", "free_space": (B,) of the chosen pose}``.
     """
@@ -298,7 +389,9 @@ def multi_start_icp(R: Tensor, t: Tensor, obj_ids, scene: Tensor, colours: Tenso
                     min_distance=icp_options.get("min_distance", 0.005), backend="cdist")
     Rc, tc = Rc.view(B, H, 3, 3), tc.view(B, H, 3)
     depth = eroded_depth(depth_roi.to(dtype), cfg.erode)
-    coarse = verify(Rc, tc, obj_ids, scene, colours, model_points, surfaces, depth, K, box, cfg)
+    vs = scene if verify_scene is None else verify_scene.to(dtype)
+    vc = colours if verify_colours is None else verify_colours.to(dtype)
+    coarse = verify(Rc, tc, obj_ids, vs, vc, model_points, surfaces, depth, K, box, cfg)
     k = min(cfg.top, H)
     best = coarse["score"].topk(k, dim=1).indices                               # (B, k)
     Rk, tk = _take(Rc, best), _take(tc, best)
@@ -306,7 +399,10 @@ def multi_start_icp(R: Tensor, t: Tensor, obj_ids, scene: Tensor, colours: Tenso
     Rf, tf, _ = icp(Rk.reshape(-1, 3, 3), tk.reshape(-1, 3), rep(fine_model, k),
                     rep(scene, k), **icp_options)
     Rf, tf = Rf.view(B, k, 3, 3), tf.view(B, k, 3)
-    fine = verify(Rf, tf, obj_ids, scene, colours, model_points, surfaces, depth, K, box, cfg)
+    if cfg.colour_icp_iterations > 0:
+        Rf, tf = coloured_icp(Rf, tf, obj_ids, vs, vc, surfaces, cfg.colour_icp_iterations,
+                              cfg.colour_icp_weight, cfg.colour_icp_max_distance)
+    fine = verify(Rf, tf, obj_ids, vs, vc, model_points, surfaces, depth, K, box, cfg)
     pick = fine["score"].argmax(1)                                              # (B,)
     rows = torch.arange(B)
     info = {"hypotheses": H, "chosen": best[rows, pick]}

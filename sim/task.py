@@ -45,8 +45,10 @@ OUTCOMES = ("success",) + FAILURES
 @dataclass
 class PickConfig:
     """How a pick is planned and executed."""
-    max_approach_angle_deg: float = field(default=70.0, metadata={
-        "help": "largest angle between a grasp's approach and straight down, degrees"})
+    max_approach_angle_deg: float = field(default=40.0, metadata={
+        "help": "largest angle between a grasp's approach and straight down, degrees (oracle "
+                "picks from 30-45 degrees succeeded 66 % of the time, from below 30 degrees "
+                "96 %)"})
     pregrasp_distance: float = field(default=0.1, metadata={
         "help": "the pre-grasp is this far back along the approach, m"})
     lift_height: float = field(default=0.2, metadata={"help": "lift after closing, m"})

@@ -267,3 +267,30 @@ def test_bad_data_config_is_a_config_error():
         DataConfig(mask_source="sam")
     with pytest.raises(ConfigError, match="num_points"):
         DataConfig(num_points=0)
+
+
+def test_verify_points_carry_full_resolution_colours_of_mask_pixels():
+    rng = np.random.default_rng(0)
+    H, W = 60, 80
+    K = fixtures_bop.K
+    rgb = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
+    depth = np.full((H, W), 0.5, np.float32)
+    depth[:, 40:] = 0.6
+    mask = np.zeros((H, W), bool)
+    mask[20:40, 30:50] = True
+    plain = crop_and_sample(rgb, depth, mask, K, DataConfig(num_points=50, crop_size=16), rng)
+    assert "verify_points" not in plain
+    out = crop_and_sample(rgb, depth, mask, K, DataConfig(num_points=50, crop_size=16,
+                                                          verify_points=300),
+                          np.random.default_rng(1))
+    P, C = out["verify_points"], out["verify_colours"]
+    assert P.shape == (300, 3) and C.shape == (300, 3) and C.dtype == np.uint8
+    uvw = P @ np.asarray(K, float).T                    # project back to the pixels
+    u = np.rint(uvw[:, 0] / uvw[:, 2]).astype(int)
+    v = np.rint(uvw[:, 1] / uvw[:, 2]).astype(int)
+    assert mask[v, u].all()
+    np.testing.assert_allclose(P[:, 2], depth[v, u], atol=1e-6)
+    np.testing.assert_array_equal(C, rgb[v, u])
+    assert len(np.unique(P, axis=0)) == 300             # distinct pixels: 400 are there
+    with pytest.raises(ConfigError, match="verify_points"):
+        DataConfig(verify_points=-1)

@@ -115,3 +115,34 @@ def test_object_table_names_missing_models(models_root, tmp_path):
     bop.save_json(tmp_path / "models" / "models_info.json", {5: {"diameter": 10.0}})
     with pytest.raises(bop.BOPFormatError, match="obj_000005.ply"):
         kp.load_object_table(tmp_path)
+
+
+def _textured_square() -> dict:
+    """A 10 cm square in z = 0 (mm) whose UV is (x, y) in [0, 1]."""
+    return {"pts": np.array([[0, 0, 0], [100, 0, 0], [100, 100, 0], [0, 100, 0]], float),
+            "faces": np.array([[0, 1, 2], [0, 2, 3]]),
+            "texture_uv": np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)}
+
+
+def test_texture_colors_at_reads_the_texel_under_each_point():
+    ply = _textured_square()
+    tex = np.array([[[255, 0, 0], [0, 255, 0]],          # row 0 is the top (v = 1): red, green
+                    [[0, 0, 255], [255, 255, 0]]], np.uint8)   # bottom: blue, yellow
+    pts = np.array([[0.02, 0.08, 0], [0.08, 0.08, 0], [0.02, 0.02, 0], [0.08, 0.02, 0]])
+    faces = np.where(pts[:, 0] >= pts[:, 1], 0, 1)     # face 0 lies below the diagonal x = y
+    got = kp.texture_colors_at(ply, tex, pts, faces)
+    np.testing.assert_array_equal(got, [[255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 0]])
+    no_uv = {k: v for k, v in ply.items() if k != "texture_uv"}
+    assert kp.texture_colors_at(no_uv, tex, pts, faces) is None
+
+
+def test_object_info_takes_surface_colours_from_the_texture():
+    ply, entry = _textured_square(), {"diameter": 141.42}
+    flat = np.zeros((4, 4, 3), np.uint8)
+    flat[...] = (12, 34, 56)
+    info = kp.compute_object_info(1, ply, entry, 100, texture=flat)
+    assert info.surface_colors.shape == (len(info.surface_points), 3)
+    assert (info.surface_colors == (12, 34, 56)).all()
+    plain = kp.compute_object_info(1, ply, entry, 100)       # no texture, no vertex colours
+    assert plain.surface_colors is None
+    np.testing.assert_array_equal(plain.surface_points, info.surface_points)

@@ -150,3 +150,44 @@ def test_bad_options_are_refused():
         ms.MultiStartConfig(erode=4)
     with pytest.raises(ConfigError, match="top"):
         ms.MultiStartConfig(top=0)
+
+
+def _cylinder(n: int, radius=0.04, height=0.1, seed: int = 0):
+    """n points on a cylinder's side about z, coloured by azimuth: (points, colours uint8)."""
+    rng = np.random.default_rng(seed)
+    a = rng.uniform(-np.pi, np.pi, n)
+    p = np.stack([radius * np.cos(a), radius * np.sin(a), rng.uniform(-height / 2, height / 2, n)], 1)
+    col = np.stack([0.5 + 0.4 * np.cos(a), 0.5 + 0.4 * np.sin(a), 0.5 * np.ones(n)], 1)
+    return p, (255 * col).astype(np.uint8)
+
+
+def _axis_angle_error(R_a, R_b) -> float:
+    """Angle (degrees) of the relative rotation."""
+    c = (np.trace(np.asarray(R_a).T @ np.asarray(R_b)) - 1) / 2
+    return math.degrees(math.acos(np.clip(c, -1, 1)))
+
+
+def test_coloured_icp_turns_a_can_about_its_axis_where_geometric_icp_cannot():
+    surface, colours = _cylinder(8192)
+    R = _rot([1.0, 0.0, 0.0], 100)                  # the axis lies across the view
+    t = np.array([0.0, 0.0, 0.5])
+    X = surface @ R.T + t
+    radial = surface * np.array([1.0, 1.0, 0.0]) @ R.T
+    front = np.flatnonzero((radial * X).sum(1) < 0)[:600]          # the camera-facing half
+    scene = torch.tensor(X[front])[None]
+    scene_col = torch.tensor(colours[front] / 255.0)[None]
+    R0 = torch.tensor(R @ _rot([0.0, 0.0, 1.0], 35))[None]          # turned about its own axis
+    t0 = torch.tensor(t)[None]
+    surf = ms.SurfaceIndex({1: (surface, colours)})
+    Rg, _, _ = icp(R0, t0, torch.tensor(surface[::4])[None], scene, iterations=20)
+    assert _axis_angle_error(Rg[0].numpy(), R) > 25               # shape alone: still turned
+    Rc, tc = ms.coloured_icp(R0[:, None], t0[:, None], [1], scene, scene_col, surf,
+                             iterations=10, colour_weight=0.1, max_distance=0.02)
+    assert _axis_angle_error(Rc[0, 0].numpy(), R) < 3
+    assert np.linalg.norm(tc[0, 0].numpy() - t) < 0.003
+
+
+def test_icp_colour_features_ignore_the_brightness_of_the_light():
+    rgb = torch.tensor([[[0.8, 0.2, 0.1], [0.2, 0.6, 0.3], [0.5, 0.5, 0.5]]], dtype=torch.float64)
+    assert torch.allclose(ms.icp_colour_features(rgb), ms.icp_colour_features(0.5 * rgb))
+

@@ -264,6 +264,9 @@ def test_multi_start_icp_recovers_rotations_icp_cannot(root, ckpt):
 
     pe = PoseEstimator.from_checkpoint(ckpt, multi_start=True)
     batch = _dataset_batch(pe, root)
+    # the estimator asks its crops for the full-resolution points verification scores
+    assert batch["verify_points"].shape[1:] == (pe.multi_start_cfg.verify_points, 3)
+    assert PoseEstimator.from_checkpoint(ckpt).data_cfg.verify_points == 0
     box = batch["obj_id"] == BOX_ID
     batch = {k: v[box] for k, v in batch.items()}
     B = len(batch["obj_id"])
