@@ -150,6 +150,16 @@ def save_ply(path: Path, vertices_mm: np.ndarray, faces: np.ndarray, normals: np
     atomic_write_bytes(Path(path), data)
 
 
+def ply_texture_file(raw: bytes) -> str | None:
+    """The texture file a PLY's header names (``comment TextureFile NAME``), or None."""
+    end = raw.find(b"end_header")
+    for line in raw[:end if end >= 0 else len(raw)].decode("ascii", "replace").splitlines():
+        tok = line.split()
+        if len(tok) >= 3 and tok[0] == "comment" and tok[1] == "TextureFile":
+            return tok[2]
+    return None
+
+
 def load_ply(path: Path) -> dict:
     """Read a PLY model (ASCII or binary little-endian, triangles) as bop_toolkit's inout.load_ply.
 
@@ -166,15 +176,13 @@ def load_ply(path: Path) -> dict:
         raise BOPFormatError(f"{path} is not a PLY file")
     header = raw[:end].decode("ascii", "replace").splitlines()
     body = raw[raw.index(b"\n", end) + 1:]
-    fmt, elements, texture_file = None, [], None
+    fmt, elements, texture_file = None, [], ply_texture_file(raw)
     for line in header:
         tok = line.split()
         if not tok:
             continue
         if tok[0] == "format":
             fmt = tok[1]
-        elif tok[0] == "comment" and len(tok) >= 3 and tok[1] == "TextureFile":
-            texture_file = tok[2]
         elif tok[0] == "element":
             elements.append([tok[1], int(tok[2]), []])
         elif tok[0] == "property" and elements:

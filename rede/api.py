@@ -218,7 +218,8 @@ class PoseEstimator:
         self.settings = settings
         from rede.multistart import MultiStartConfig
 
-        #: Hypotheses and verification weights of ``settings.multi_start``.
+        #: Hypotheses and verification weights of ``settings.multi_start``; its
+        #: ``verify_points`` is copied into ``data_cfg`` here, so set that one at construction.
         self.multi_start_cfg = MultiStartConfig()
         self._surfaces, self._dense = None, None
         cfg = data_cfg or DataConfig()
@@ -429,20 +430,22 @@ class PoseEstimator:
             self._build_surfaces()
         s, dev = self.settings, self.device
         take = lambda k: torch.as_tensor(batch[k]).to(dev)[rows]
-        colours = multistart.observed_colours(take("rgb").float(), take("choose"),
-                                              torch.tensor(IMAGENET_MEAN), torch.tensor(IMAGENET_STD))
         obj_ids = [self.obj_ids[int(i)] for i in idx[rows]]
-        verify = {}
-        if "verify_points" in batch and "verify_colours" in batch:
-            verify = {"verify_scene": take("verify_points").double(),
-                      "verify_colours": take("verify_colours").double() / 255.0}
+        if "verify_points" in batch and "verify_colours" in batch:     # full resolution
+            verify_scene = take("verify_points").double()
+            colours = take("verify_colours").double() / 255.0
+        else:                                  # the network's points, colours of the crop
+            verify_scene = None
+            colours = multistart.observed_colours(take("rgb").float(), take("choose"),
+                                                  torch.tensor(IMAGENET_MEAN),
+                                                  torch.tensor(IMAGENET_STD))
         return multistart.multi_start_icp(
             R[rows].double(), t[rows].double(), obj_ids, points[rows], colours,
             self._mp[idx[rows]], self._kps[idx[rows], -1], self._surfaces, take("depth_roi"),
             take("K"), take("depth_box"), self.multi_start_cfg,
             dict(iterations=s.icp_iterations, max_distance=s.icp_max_distance,
                  min_distance=s.icp_min_distance, trim=s.icp_trim),
-            None if self._dense is None else self._dense[idx[rows]], **verify)
+            None if self._dense is None else self._dense[idx[rows]], verify_scene)
 
     def model_points(self, obj_id: Tensor) -> Tensor:
         """(B,) obj_ids -> (B, M, 3) model points (model frame, metres) on the device."""

@@ -261,11 +261,9 @@ def _cached_object_info(obj_id: int, ply_path: str, ply_stat: tuple, entry_json:
     """
     path = Path(ply_path)
     raw = path.read_bytes()
-    header = raw[:raw.find(b"end_header")].decode("ascii", "replace").split()
-    for i, tok in enumerate(header[:-2]):           # the texture's content keys it too
-        if tok == "comment" and header[i + 1] == "TextureFile":
-            tex = path.parent / header[i + 2]
-            raw += tex.read_bytes() if tex.is_file() else b""
+    texture = bop.ply_texture_file(raw)             # the texture's content keys it too
+    if texture and (path.parent / texture).is_file():
+        raw += (path.parent / texture).read_bytes()
     key = hashlib.sha1(raw + entry_json.encode()
                        + f"|v{CACHE_VERSION}|{n_model_points}|{n_fps}|{seed}|{N_DENSE}".encode())
     cache = path.parent / CACHE_DIRNAME / f"{path.stem}_{key.hexdigest()[:16]}.npz"

@@ -200,10 +200,9 @@ def colour_features(rgb: Tensor) -> Tensor:
 def icp_colour_features(rgb: Tensor) -> Tensor:
     """(..., N, 3) colours in [0, 1] -> (..., N, 3) chromaticity (r, g over r + g + b) and
     intensity over its mean over N: what a shaded observation and an albedo texture share."""
-    total = rgb.sum(-1, keepdim=True)
-    chroma = rgb[..., :2] / total.clamp_min(1e-3)
-    intensity = total / total.mean(-2, keepdim=True).clamp_min(1e-3)
-    return torch.cat([chroma, 0.25 * intensity], -1)
+    f = colour_features(rgb)
+    intensity = f[..., 2:] / f[..., 2:].mean(-2, keepdim=True).clamp_min(1e-3 / 3)
+    return torch.cat([f[..., :2], 0.25 * intensity], -1)
 
 
 def coloured_icp(R: Tensor, t: Tensor, obj_ids, scene: Tensor, colours: Tensor,
@@ -354,18 +353,17 @@ def multi_start_icp(R: Tensor, t: Tensor, obj_ids, scene: Tensor, colours: Tenso
                     model_points: Tensor, centre: Tensor, surfaces: SurfaceIndex, depth_roi: Tensor,
                     K: Tensor, box: Tensor, cfg: MultiStartConfig | None = None,
                     icp_options: dict | None = None, dense_points: Tensor | None = None,
-                    verify_scene: Tensor | None = None, verify_colours: Tensor | None = None
-                    ) -> tuple[Tensor, Tensor, dict]:
+                    verify_scene: Tensor | None = None) -> tuple[Tensor, Tensor, dict]:
     """The best-verified pose among ICP runs from many starts (see the module docstring).
 
     R (B, 3, 3), t (B, 3) initial model -> camera poses; obj_ids (B,); scene (B, N, 3)
-    camera-frame points, colours (B, N, 3) their colours in [0, 1]; model_points (B, M, 3)
+    camera-frame points for ICP; ``verify_scene`` (B, V, 3): other observed points (more, at
+    full resolution) that verification and coloured ICP score instead of ``scene``; colours
+    (B, N or V, 3) in [0, 1] those scored points' colours; model_points (B, M, 3)
     and centre (B, 3) model frame; surfaces the objects' :class:`SurfaceIndex`; depth_roi
     (B, S, S) the depth of the boxes ``box`` (B, 4) [x0, y0, x1, y1] (0 = missing), K
     (B, 3, 3); ``icp_options``: the
-    final ICP's keyword arguments (iterations, max_distance, min_distance, trim);
-    ``verify_scene`` (B, V, 3) / ``verify_colours`` (B, V, 3) in [0, 1]: other (more, full
-    resolution) observed points that verification scores instead of ``scene`` / ``colours`` ->
+    final ICP's keyword arguments (iterations, max_distance, min_distance, trim) ->
     (R, t, info) with info ``{"hypotheses": H, "chosen": (B,) hypothesis index,
     "score", "geometry", "colour", "free_space": (B,) of the chosen pose}``.
     """
@@ -390,8 +388,7 @@ def multi_start_icp(R: Tensor, t: Tensor, obj_ids, scene: Tensor, colours: Tenso
     Rc, tc = Rc.view(B, H, 3, 3), tc.view(B, H, 3)
     depth = eroded_depth(depth_roi.to(dtype), cfg.erode)
     vs = scene if verify_scene is None else verify_scene.to(dtype)
-    vc = colours if verify_colours is None else verify_colours.to(dtype)
-    coarse = verify(Rc, tc, obj_ids, vs, vc, model_points, surfaces, depth, K, box, cfg)
+    coarse = verify(Rc, tc, obj_ids, vs, colours, model_points, surfaces, depth, K, box, cfg)
     k = min(cfg.top, H)
     best = coarse["score"].topk(k, dim=1).indices                               # (B, k)
     Rk, tk = _take(Rc, best), _take(tc, best)
@@ -400,9 +397,9 @@ def multi_start_icp(R: Tensor, t: Tensor, obj_ids, scene: Tensor, colours: Tenso
                     rep(scene, k), **icp_options)
     Rf, tf = Rf.view(B, k, 3, 3), tf.view(B, k, 3)
     if cfg.colour_icp_iterations > 0:
-        Rf, tf = coloured_icp(Rf, tf, obj_ids, vs, vc, surfaces, cfg.colour_icp_iterations,
+        Rf, tf = coloured_icp(Rf, tf, obj_ids, vs, colours, surfaces, cfg.colour_icp_iterations,
                               cfg.colour_icp_weight, cfg.colour_icp_max_distance)
-    fine = verify(Rf, tf, obj_ids, vs, vc, model_points, surfaces, depth, K, box, cfg)
+    fine = verify(Rf, tf, obj_ids, vs, colours, model_points, surfaces, depth, K, box, cfg)
     pick = fine["score"].argmax(1)                                              # (B,)
     rows = torch.arange(B)
     info = {"hypotheses": H, "chosen": best[rows, pick]}
