@@ -3,7 +3,8 @@
     python bench/bench_render.py --objects ../shared/ycb --frames 10 [--shading fast|pbr]
 
 Times (wall clock and process CPU, which includes llvmpipe's threads) per stage: the colour
-pass, the segmentation pass (instance ids + depth), all amodal masks, and the depth noise;
+pass (with its depth), the per-object passes (amodal masks and the instance map), and the
+depth noise;
 plus the renderer's creation and set_scene (first: loads the meshes; later: cached).
 The set-up is the data generator's: random lights and textures, floor, background.
 Target (issue 2): the whole frame (render + noise) within ~0.35 s on one core, so that two
@@ -74,7 +75,7 @@ def main(argv=None) -> int:
         c1, w1 = time.process_time(), time.perf_counter()
         apply_depth_noise(out.depth, rng, rgb=out.rgb)
         c2, w2 = time.process_time(), time.perf_counter()
-        rows.append([out.timings["rgb"], out.timings["seg"], out.timings["amodal"],
+        rows.append([out.timings["rgb"], out.timings["objects"],
                      w2 - w1, w2 - w0, c1 - c0, c2 - c1, c2 - c0])
     renderer.close()
     med = np.median(np.array(rows), axis=0) * 1000
@@ -82,10 +83,9 @@ def main(argv=None) -> int:
           f"{t_again * 1000:.0f} ms; shading={a.shading}, "
           f"LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS', 'default')}")
     print(f"median over {a.frames} frames, 640x480, {len(state.objects)} objects + tray:")
-    print(f"  wall: rgb {med[0]:.0f} ms, seg (inst+depth) {med[1]:.0f} ms, "
-          f"amodal ({len(state.objects)}) {med[2]:.0f} ms, noise {med[3]:.0f} ms, "
-          f"frame {med[4]:.0f} ms")
-    print(f"  cpu:  render {med[5]:.0f} ms, noise {med[6]:.0f} ms, frame {med[7]:.0f} ms")
+    print(f"  wall: rgb + depth {med[0]:.0f} ms, object passes ({len(state.objects)}: amodal "
+          f"masks + instance map) {med[1]:.0f} ms, noise {med[2]:.0f} ms, frame {med[3]:.0f} ms")
+    print(f"  cpu:  render {med[4]:.0f} ms, noise {med[5]:.0f} ms, frame {med[6]:.0f} ms")
     return 0
 
 

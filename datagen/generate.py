@@ -122,17 +122,21 @@ def generate_scene_folder(objects: list[ObjectSpec], cfg: DatagenConfig, scene_i
     obj_ids = [it.spec.obj_id for it in placed]
     T_mesh_model = np.stack([np.linalg.inv(model_transform(it.spec, cfg.model_frame)) for it in placed])
     T_world_model = state.object_poses() @ T_mesh_model
-    t_render = 0.0
+    t_render = t_noise = t_write = 0.0
     with bop.SceneWriter(cfg.out, cfg.split, scene_id, rgb_format=cfg.rgb_format) as writer:
         for im_id, T in enumerate(T_wc):
             t1 = time.perf_counter()
             out = renderer.render(T)
-            t_render += time.perf_counter() - t1
+            t2 = time.perf_counter()
             depth = apply_depth_noise(out.depth, rng_noise, cfg.depth_noise, rgb=out.rgb)
+            t3 = time.perf_counter()
             T_cw = np.linalg.inv(T)
             visib = out.inst[None] == np.arange(len(placed))[:, None, None]
             writer.add_frame(im_id, out.rgb, depth, intr.K, T_cw, obj_ids, T_cw @ T_world_model,
                              out.amodal, visib)
+            t_render, t_noise, t_write = t_render + t2 - t1, t_noise + t3 - t2, \
+                t_write + time.perf_counter() - t3
     total = time.perf_counter() - t0
     return {"scene_id": scene_id, "frames": len(T_wc), "attempts": state.attempts,
-            "physics_s": t_phys, "render_s": t_render, "total_s": total}
+            "physics_s": t_phys, "render_s": t_render, "noise_s": t_noise, "write_s": t_write,
+            "total_s": total}

@@ -88,6 +88,8 @@ def _work(objects, cfg, scene_id, parallel: bool = False):  # top-level: pools p
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     if parallel:  # one llvmpipe render thread per worker: the workers already fill the cores
         os.environ.setdefault("LP_NUM_THREADS", "1")
+        import cv2
+        cv2.setNumThreads(1)   # nor OpenCV's pool (depth noise): it would only contend
     return generate_scene_folder(objects, cfg, scene_id)
 
 

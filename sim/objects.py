@@ -391,13 +391,19 @@ def _check_unique_ids(named_ids: list[tuple[str, int]], folder: Path) -> None:
 @lru_cache(maxsize=256)
 def _load_mesh_cached(path: str, mtime_ns: int, scale: float):
     import trimesh
-    try:
-        with np.errstate(invalid="ignore"):     # trimesh casts NaN uv while merging
-            mesh = trimesh.load(path, force="mesh")
-    except Exception as e:  # noqa: BLE001 - trimesh raises many kinds
-        raise ObjectSetError(f"cannot read mesh {path}: {e}") from None
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise ObjectSetError(f"mesh {path} has no triangles")
+
+    from sim import mesh_cache
+    stored = mesh_cache.cache_file(default_cache_dir(), path)
+    mesh = mesh_cache.load(stored) if stored.is_file() else None
+    if mesh is None:
+        try:
+            with np.errstate(invalid="ignore"):     # trimesh casts NaN uv while merging
+                mesh = trimesh.load(path, force="mesh")
+        except Exception as e:  # noqa: BLE001 - trimesh raises many kinds
+            raise ObjectSetError(f"cannot read mesh {path}: {e}") from None
+        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+            raise ObjectSetError(f"mesh {path} has no triangles")
+        mesh_cache.save(mesh, stored)
     if scale != 1.0:
         mesh.apply_scale(scale)
     return mesh

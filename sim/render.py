@@ -5,12 +5,14 @@ One :class:`Renderer` per worker process (it owns an EGL context; pyrender is im
 is created, never at module import).  It keeps every mesh it has loaded, so a YCB model is read
 and converted once per process.  Per frame, :meth:`Renderer.render` makes
 
-1. the colour pass (4x MSAA, lights);
-2. one segmentation pass: flat colours that encode the object index (support, floor and
-   distractors in black, so they occlude), whose depth buffer is the returned depth (sampled at
-   pixel centres, hence exactly consistent with the instance map);
-3. the amodal masks: each object alone in a segmentation pass whose viewport is cropped to the
-   object's projected bounding box (a few ms each instead of a full-frame pass).
+1. the colour pass (lights; no MSAA by default), whose depth buffer is the returned depth
+   (with MSAA, a depth pass of its own);
+2. one depth pass per object alone, its viewport cropped to the object's projected bounding
+   box (a few ms each instead of a full-frame pass).  These give the amodal masks, and, put
+   together with the colour pass's depth, the instance map: a pixel belongs to the nearest
+   object when nothing else lies in front of it.  The same triangles are rasterised at the
+   same pixel centres in both passes, so the instance map is consistent with the depth.
+   (An instance-id pass used to do this; dropping it saves ~25 % of a frame.)
 
 Camera convention: OpenCV (``T_world_cam``, x right, y down, z forward; pixel centres at integer
 coordinates).  pyrender wants OpenGL cameras and puts pixel centres at half-integers, so poses
@@ -45,6 +47,8 @@ BACKGROUNDS = ("color", "texture", "image")
 SHADINGS = ("fast", "pbr")
 ZNEAR, ZFAR = 0.05, 20.0
 MAX_LIGHTS = 4              # pyrender's limit per light kind
+VISIBLE_TOL = 1e-4          # relative depth tolerance: an object pixel is visible when nothing
+                            # else lies more than this in front of it
 
 
 class RenderError(UserError):
@@ -188,17 +192,6 @@ def projected_box(points_cam: np.ndarray, K: np.ndarray, width: int, height: int
     if u1 <= u0 or v1 <= v0:
         return None
     return u0, v0, u1, v1
-
-
-def encode_ids(n: int) -> np.ndarray:
-    """(n, 3) uint8 segmentation colours of objects 0..n-1 (index + 1 in R + 256 G)."""
-    k = np.arange(1, n + 1)
-    return np.stack([k & 255, (k >> 8) & 255, np.zeros_like(k)], -1).astype(np.uint8)
-
-
-def decode_ids(seg: np.ndarray) -> np.ndarray:
-    """(H, W) int16 object indices (-1 = none) from an (H, W, 3) segmentation image."""
-    return (seg[..., 0].astype(np.int32) + 256 * seg[..., 1].astype(np.int32) - 1).astype(np.int16)
 
 
 # ----------------------------------------------------------------------------- mesh loading
@@ -622,8 +615,7 @@ class Renderer:
         self._camera = pr.IntrinsicsCamera(*gl_intrinsics(self.intrinsics.K), znear=ZNEAR,
                                            zfar=ZFAR)
         self._cam_node = scene.add(self._camera, pose=np.eye(4))
-        self._seg_map = {n: c for n, c in zip(self._obj_nodes, encode_ids(len(self._obj_nodes)))}
-        self._seg_map.update({n: np.zeros(3, np.uint8) for n in others})
+        self._all_nodes = {n: (0, 0, 0) for n in self._obj_nodes + others}
         self._background = self._background_image(rng)
         if self._background is not None:
             scene.bg_color = np.append(self._background.reshape(-1, 3).mean(0) / 255.0, 1.0)
@@ -645,48 +637,69 @@ class Renderer:
         scene.set_pose(self._cam_node, opencv_to_opengl(T_world_cam))
         self._set_camera(K)
         t0 = time.perf_counter()
-        rgb, _ = self._gl.render(scene)
-        t1 = time.perf_counter()
-        seg, depth = self._gl.render(scene, pr.RenderFlags.SEG, self._seg_map)
-        inst = decode_ids(seg)
-        rgb = np.array(rgb)
+        rgb, depth = self._gl.render(scene)
+        if self.cfg.msaa:   # a multisampled depth buffer resolves to other depths at edges
+            depth = self._gl.render(scene, pr.RenderFlags.SEG | pr.RenderFlags.DEPTH_ONLY,
+                                    self._all_nodes)
+        rgb, depth = np.array(rgb), np.asarray(depth, np.float32)
         if self._background is not None:
             empty = depth <= 0
             rgb[empty] = self._background[empty]
+        t1 = time.perf_counter()
+        amodal, inst = self._object_passes(T_world_cam, K, depth)
         t2 = time.perf_counter()
-        amodal = self.amodal_masks(T_world_cam, K)
-        n = len(self._obj_nodes)
-        if n:
-            amodal |= inst[None] == np.arange(n, dtype=np.int16)[:, None, None]
-        t3 = time.perf_counter()
-        return RenderOutput(rgb=rgb, depth=np.asarray(depth, np.float32), inst=inst,
-                            amodal=amodal, K=K, T_world_cam=T_world_cam,
-                            timings={"rgb": t1 - t0, "seg": t2 - t1, "amodal": t3 - t2})
+        return RenderOutput(rgb=rgb, depth=depth, inst=inst, amodal=amodal, K=K,
+                            T_world_cam=T_world_cam,
+                            timings={"rgb": t1 - t0, "objects": t2 - t1})
 
     def amodal_masks(self, T_world_cam: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:
         """(n_objects, H, W) bool: each object's silhouette alone (no occluders), rendered in a
-        segmentation pass whose viewport is cropped to its projected bounding box."""
-        pr, scene, gl = self._pr, self._scene, self._gl
+        depth pass whose viewport is cropped to its projected bounding box."""
         K = self.intrinsics.K if K is None else np.asarray(K, float)
+        return self._object_passes(T_world_cam, K)[0]
+
+    def _object_passes(self, T_world_cam: np.ndarray, K: np.ndarray,
+                       scene_depth: np.ndarray | None = None) -> tuple:
+        """One depth pass per object alone, its viewport cropped to the object's projected box.
+
+        Returns the amodal masks (n, H, W) bool and, given the scene's depth (H, W) from the
+        colour pass, the instance map (H, W) int16: at each pixel the nearest object, where
+        nothing else (support, floor, distractor) lies in front of it.  Both passes rasterise
+        the same triangles at the same pixel centres, so the depths agree to ~1e-7 relative;
+        ``VISIBLE_TOL`` absorbs that.
+        """
+        pr, scene, gl = self._pr, self._scene, self._gl
         T_cam_world = np.linalg.inv(np.asarray(T_world_cam, float))
         scene.set_pose(self._cam_node, opencv_to_opengl(T_world_cam))
-        out = np.zeros((len(self._obj_nodes), self.height, self.width), bool)
+        H, W = self.height, self.width
+        amodal = np.zeros((len(self._obj_nodes), H, W), bool)
+        nearest = np.full((H, W), np.inf, np.float32)
+        index = np.full((H, W), -1, np.int16)
         flags = pr.RenderFlags.SEG | pr.RenderFlags.DEPTH_ONLY
         try:
             for i, (node, verts) in enumerate(zip(self._obj_nodes, self._obj_vertices)):
                 T = T_cam_world @ scene.get_pose(node)
-                box = projected_box(verts @ T[:3, :3].T + T[:3, 3], K, self.width, self.height)
+                box = projected_box(verts @ T[:3, :3].T + T[:3, 3], K, W, H)
                 if box is None:
                     continue
                 u0, v0, u1, v1 = box
                 gl.viewport_width, gl.viewport_height = u1 - u0, v1 - v0
                 self._set_camera(K, u0, v0)
                 d = gl.render(scene, flags, {node: (255, 255, 255)})
-                out[i, v0:v1, u0:u1] = d > 0
+                hit = d > 0
+                amodal[i, v0:v1, u0:u1] = hit
+                near = nearest[v0:v1, u0:u1]
+                closer = hit & (d < near)
+                near[closer] = d[closer]
+                index[v0:v1, u0:u1][closer] = i
         finally:
-            gl.viewport_width, gl.viewport_height = self.width, self.height
+            gl.viewport_width, gl.viewport_height = W, H
             self._set_camera(K)
-        return out
+        if scene_depth is None:
+            return amodal, None
+        front = np.where(scene_depth > 0, scene_depth, np.inf) * (1.0 + VISIBLE_TOL)
+        inst = np.where(nearest <= front, index, np.int16(-1)).astype(np.int16)
+        return amodal, inst
 
     def object_depth(self, index: int, T_world_cam: np.ndarray,
                      K: np.ndarray | None = None) -> np.ndarray:

@@ -14,8 +14,7 @@ from scipy.spatial import cKDTree
 
 from sim import textures
 from sim.camera import CameraIntrinsics, backproject, look_at, project
-from sim.render import (RenderConfig, RenderError, decode_ids, encode_ids, kelvin_to_rgb,
-                        load_trimesh, projected_box)
+from sim.render import RenderConfig, RenderError, kelvin_to_rgb, load_trimesh, projected_box
 from sim.scene_state import SceneItem, SceneState
 
 TRAY = Path(pybullet_data.getDataPath()) / "tray" / "tray_textured.obj"
@@ -129,7 +128,7 @@ def test_same_seed_same_image(renderer, scene, frame):
     assert np.abs(other.rgb.astype(int) - frame.rgb).mean() > 5
 
 
-def test_projected_box_and_id_codes():
+def test_projected_box():
     K = CameraIntrinsics().K
     pts = np.array([[0.0, 0.0, 1.0], [0.05, 0.02, 1.0]])
     u0, v0, u1, v1 = projected_box(pts, K, 640, 480, margin=0)
@@ -138,10 +137,6 @@ def test_projected_box_and_id_codes():
     assert v0 <= uv[:, 1].min() and uv[:, 1].max() < v1
     assert projected_box(pts + [5.0, 0, 0], K, 640, 480) is None          # off the image
     assert projected_box(pts - [0, 0, 1.0], K, 640, 480) == (0, 0, 640, 480)  # behind
-    ids = np.arange(-1, 300)
-    seg = np.zeros((len(ids), 1, 3), np.uint8)
-    seg[1:, 0] = encode_ids(300)
-    assert np.array_equal(decode_ids(seg)[:, 0], ids)
 
 
 def test_kelvin_to_rgb_warm_to_cold():
@@ -232,3 +227,38 @@ def test_msaa_only_changes_the_colour_at_edges(renderer, scene, frame):
     edges = cv2.dilate(cv2.Canny(frame.inst.astype(np.uint8) * 40, 1, 1), np.ones((3, 3), np.uint8)) > 0
     assert diff.any(), "4x MSAA should smooth some edge pixels"
     assert (diff & ~edges).mean() < 0.01
+
+
+def test_instance_map_is_the_nearest_object_with_nothing_in_front(frame, scene, renderer):
+    """Against full-frame reference passes of each object alone: a pixel shows the nearest
+    object (the can in front of the box), unless something else lies in front of it."""
+    state, T_world_cam = scene
+    renderer.set_scene(state, np.random.default_rng(0))
+    frame = renderer.render(T_world_cam)
+    ref = np.stack([renderer.object_depth(i, T_world_cam) for i in range(len(state.objects))])
+    d = np.where(ref > 0, ref, np.inf)
+    scene_depth = np.where(frame.depth > 0, frame.depth, np.inf)
+    expected = np.where(d.min(0) <= scene_depth * (1 + 1e-4), d.argmin(0), -1)
+    assert (expected != frame.inst).mean() < 1e-4
+    assert len(np.unique(d.argmin(0)[np.isfinite(d.min(0))])) == 3     # all three overlap
+
+
+def test_a_distractor_in_front_hides_an_object(ycb_dir, renderer, tmp_path):
+    """A plate (a distractor) over half of a can seen from above: those pixels are not the
+    can's, though its amodal mask still covers them."""
+    import trimesh
+    T_world_cam = np.diag([1.0, -1.0, -1.0, 1.0])
+    T_world_cam[2, 3] = 1.0                              # 1 m above the origin, looking down
+    can = _upright(ycb_dir / "005_tomato_soup_can" / "google_16k" / "textured.obj", (0.0, 0.0), 0)
+    path = tmp_path / "plate.obj"
+    trimesh.creation.box(extents=(0.1, 0.2, 0.005)).export(path)
+    plate = np.eye(4)
+    plate[:3, 3] = [0.05, 0.0, 0.2]                      # covers x > 0, above the can's top
+    renderer.set_scene(SceneState([can]), np.random.default_rng(0))
+    alone = renderer.render(T_world_cam)
+    renderer.set_scene(SceneState([can, SceneItem("distractor", path, plate, rgba=(0.2, 0.8, 0.2, 1))]),
+                       np.random.default_rng(0))
+    covered = renderer.render(T_world_cam)
+    left = np.arange(640)[None, :] < renderer.intrinsics.K[0, 2]   # image u < cx: world x < 0
+    assert (alone.inst == 0).sum() > 1000 and np.array_equal(alone.amodal, covered.amodal)
+    assert np.array_equal(covered.inst == 0, (alone.inst == 0) & left)
