@@ -75,7 +75,7 @@ from sim.objects import load_objects, sample_surface_points, select_objects
 from sim.scene import SceneConfig
 from sim.scene_state import SceneItem, SceneState
 from sim.task import (PickConfig, PickTask, dilate, pickable_fraction, prepare_grasp_sets,
-                      scene_cloud)
+                      same_contacts, scene_cloud)
 
 ENV_ID = "rede/PickClutter-v0"
 ROBOTS = ("hand", "arm")
@@ -365,6 +365,7 @@ class PickClutterEnv(gym.Env):
         self.T_world_cam = overhead_camera(rng, self.cfg, np.array([0.0, 0.0, self._center[2]]))
         self._episode_items = list(state.items)
         self._removed: set[int] = set()
+        self._failed_grasps: dict[int, list[np.ndarray]] = {}   # obj_id -> object-frame grasps
         self.steps = 0
         self.failures_in_row = 0
         t1 = time.perf_counter()
@@ -538,6 +539,9 @@ class PickClutterEnv(gym.Env):
             else:
                 result = self.task.execute(self.robot, plan.T_world_grasp, oid, plan.width)
                 outcome, info["lifted"] = result.outcome, result.lifted
+                if outcome != "success" and kind == 0:
+                    T_obj = invert_rigid(self._world_pose(pose)) @ plan.T_world_grasp
+                    self._failed_grasps.setdefault(oid, []).append(T_obj)
                 physics = True
                 self._park()
                 info["removed"] = self.task.settle()
@@ -568,15 +572,23 @@ class PickClutterEnv(gym.Env):
             return f"obj_id {oid} is {known}; objects in the tray: {self.task.object_ids}"
         return check_pose(pose)
 
-    def _plan(self, oid: int, pose: np.ndarray, kind: int, with_adds: bool = False):
-        pose = pose.copy()
+    def _world_pose(self, pose: np.ndarray) -> np.ndarray:
+        """(4, 4) world pose of a camera-frame pose from an action (rotation orthonormalised)."""
+        pose = np.array(pose, float)
         pose[:3, :3] = orthonormalize(pose[:3, :3])
-        T_world = self.T_world_cam @ pose
+        return self.T_world_cam @ pose
+
+    def _plan(self, oid: int, pose: np.ndarray, kind: int, with_adds: bool = False):
+        T_world = self._world_pose(pose)
         adds = None
+        tried = None
         if kind == 0:
             if with_adds:
                 adds = adds_distance(T_world, self.task.true_pose(oid), self._surface(oid))
             grasps, scores, widths = self.task.candidates(oid, T_world)
+            if self.cfg.pick.avoid_failed_grasps and self._failed_grasps.get(oid):
+                tried = same_contacts(self.task.grasp_sets[oid].T_obj_grasp,
+                                      np.stack(self._failed_grasps[oid]))
         else:
             grasps, scores, widths = T_world[None], np.ones(1), None
         seen = self._ids == oid
@@ -588,8 +600,12 @@ class PickClutterEnv(gym.Env):
             model = self._surface(oid) @ T_world[:3, :3].T + T_world[:3, 3]
             d, _ = cKDTree(model).query(cloud, distance_upper_bound=self.cfg.pick.target_clearance)
             cloud = cloud[~np.isfinite(d)]
+        target = None
+        if kind == 0 and seen.any():
+            target = scene_cloud(self._depth, self.intrinsics.K, self.T_world_cam,
+                                 ~self._masks[seen].any(0), self.cfg.pick.support_voxel)
         robot = self.robot if self.cfg.robot == "arm" else None
-        return self.task.plan(grasps, scores, cloud, robot, widths), adds
+        return self.task.plan(grasps, scores, cloud, robot, widths, target, tried), adds
 
     def plan(self, action):
         """The grasp a step with ``action`` would execute, planned from the observation and the

@@ -14,7 +14,9 @@ Planning (:meth:`PickTask.plan`): the target's grasp set moved by the *estimated
 then the grasps that approach more than ``max_approach_angle_deg`` from straight down, whose
 hand boxes (swept back to the pre-grasp) would hit the scene *as observed* - the depth point
 cloud without the target's own mask pixels - or reach below the tray floor, or that the robot
-cannot reach, are dropped; the best remaining one (grasp-set score, then verticality) is run.
+cannot reach, or whose open finger pads hold none of the target's own observed points (a grasp
+on a handle that the estimate put where nothing is seen), are dropped; the best remaining one
+(grasp-set score, then verticality) is run.
 
 Execution (:meth:`PickTask.execute`): pre-grasp ``pregrasp_distance`` back along the approach
 (the floating hand is put there, the arm moves there), approach, close, lift ``lift_height``
@@ -85,6 +87,19 @@ class PickConfig:
         "help": "most candidates checked for reachability (arm IK) per pick"})
     settle_seconds: float = field(default=1.5, metadata={
         "help": "simulated seconds the pile may take to come to rest after a pick"})
+    min_support_points: int = field(default=3, metadata={
+        "help": "a grasp is 'supported' when at least this many of the target's observed "
+                "points (its visible mask, back-projected) lie between the open finger pads "
+                "(0: no check).  A pose turned about a near-symmetry (a mug about its axis) "
+                "puts handle grasps where nothing is seen"})
+    require_support: bool = field(default=True, metadata={
+        "help": "run only supported grasps (else they merely rank first)"})
+    avoid_failed_grasps: bool = field(default=True, metadata={
+        "help": "after a failed pick, the grasps with the same contacts on that object (in its "
+                "estimated frame) rank last for the rest of the episode, so that a retry from "
+                "the same estimate tries another grasp"})
+    support_voxel: float = field(default=0.002, metadata={
+        "help": "the target's observed points are thinned to one per this voxel, m"})
 
     def __post_init__(self):
         if not 0 < self.max_approach_angle_deg <= 180:
@@ -95,7 +110,7 @@ class PickConfig:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)!r}")
         for name in ("hold_seconds", "collision_margin", "floor_clearance", "mask_dilation_px",
-                     "target_clearance"):
+                     "target_clearance", "min_support_points", "support_voxel"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if int(self.approach_variants) != self.approach_variants or self.approach_variants < 0:
@@ -145,6 +160,27 @@ def hand_hits_points(T_world_grasp: np.ndarray, points: np.ndarray,
         hit[i] = points_in_boxes(near @ T[i, :3, :3].astype(np.float32), centers, halves,
                                  margin).any()
     return hit
+
+
+def points_between_pads(T_world_grasp: np.ndarray, points: np.ndarray,
+                        gripper: GripperGeometry | None = None, width=MAX_WIDTH) -> np.ndarray:
+    """How many of ``points`` (N, 3) (world frame) lie between the finger pads of each grasp
+    (G, 4, 4) opened ``width`` (scalar or (G,)): in the box spanned by the pads (TCP frame
+    |x| <= width / 2, |y| <= pad half width, z over the pad's extent).  (G,) int."""
+    gripper = gripper or GripperGeometry()
+    T = np.asarray(T_world_grasp, float).reshape(-1, 4, 4)
+    widths = np.broadcast_to(np.asarray(width, float), (len(T),))
+    pts = np.asarray(points, float).reshape(-1, 3)
+    z0, z1 = gripper.pad_z
+    count = np.zeros(len(T), int)
+    if not len(pts):
+        return count
+    for i in range(len(T)):
+        local = (pts - T[i, :3, 3]) @ T[i, :3, :3]
+        count[i] = int(np.count_nonzero((np.abs(local[:, 0]) <= widths[i] / 2)
+                                        & (np.abs(local[:, 1]) <= gripper.pad_half_y)
+                                        & (local[:, 2] >= z0) & (local[:, 2] <= z1)))
+    return count
 
 
 def hand_below(T_world_grasp: np.ndarray, z_floor: float,
@@ -292,9 +328,31 @@ def dilate(mask: np.ndarray, pixels: int) -> np.ndarray:
     return cv2.dilate(np.asarray(mask, np.uint8), k).astype(bool)
 
 
-def rank_grasps(T_world_grasp: np.ndarray, scores: np.ndarray) -> np.ndarray:
-    """Indices of the grasps, best first: grasp-set score, then the most vertical approach."""
-    return np.lexsort((approach_angles(T_world_grasp), -np.round(np.asarray(scores, float), 3)))
+def rank_grasps(T_world_grasp: np.ndarray, scores: np.ndarray,
+                supported: np.ndarray | None = None, tried: np.ndarray | None = None
+                ) -> np.ndarray:
+    """Indices of the grasps, best first: supported by observed points (when ``supported``
+    (G,) bool is given), then not ``tried`` (G,) bool before, then grasp-set score, then the
+    most vertical approach."""
+    keys = [approach_angles(T_world_grasp), -np.round(np.asarray(scores, float), 3)]
+    for flag in (tried, None if supported is None else ~np.asarray(supported, bool)):
+        if flag is not None:
+            keys.append(np.asarray(flag, bool))
+    return np.lexsort(tuple(keys))
+
+
+def same_contacts(T_a: np.ndarray, T_b: np.ndarray, position_tol: float = 0.003,
+                  axis_cos: float = 0.95) -> np.ndarray:
+    """Which grasps (G, 4, 4) close on the same contacts as one of ``T_b`` (F, 4, 4), all in
+    one frame: TCPs within ``position_tol`` m and closing axes x parallel or antiparallel
+    (|cos| >= ``axis_cos``), whatever the approach about that axis.  (G,) bool."""
+    T_a = np.asarray(T_a, float).reshape(-1, 4, 4)
+    T_b = np.asarray(T_b, float).reshape(-1, 4, 4)
+    if not len(T_a) or not len(T_b):
+        return np.zeros(len(T_a), bool)
+    near = np.linalg.norm(T_a[:, None, :3, 3] - T_b[None, :, :3, 3], axis=-1) <= position_tol
+    parallel = np.abs(np.einsum("gk,fk->gf", T_a[:, :3, 0], T_b[:, :3, 0])) >= axis_cos
+    return (near & parallel).any(1)
 
 
 def translate(T: np.ndarray, local=None, world=None) -> np.ndarray:
@@ -420,11 +478,15 @@ class PickTask:
         return np.asarray(T_world_obj, float) @ gs.T_obj_grasp, np.asarray(gs.scores, float), opening
 
     def plan(self, T_world_grasps: np.ndarray, scores: np.ndarray, cloud: np.ndarray,
-             robot=None, widths=None) -> Plan:
+             robot=None, widths=None, target_cloud: np.ndarray | None = None,
+             tried: np.ndarray | None = None) -> Plan:
         """Filter candidate grasps (G, 4, 4) against the observed ``cloud`` (N, 3) (the scene
         without the target) and the tray's known walls, and pick the best one (see the module
         docstring); the arm (``robot`` with ``solve``) must reach the grasp, its pre-grasp and
-        its lift."""
+        its lift.  With the target's own observed points ``target_cloud`` (M, 3), only the
+        grasps whose open pads hold at least ``min_support_points`` of them are kept
+        (``require_support``; else they rank first).  ``tried`` (G,) bool: grasps that failed
+        before, ranked after the others."""
         cfg = self.cfg
         cloud = np.asarray(cloud, float).reshape(-1, 3)
         cloud = np.concatenate([cloud[cloud[:, 2] > self.support.surface_z + cfg.floor_band],
@@ -441,7 +503,15 @@ class PickTask:
                                     cfg.pregrasp_distance, cfg.collision_margin)
         counts["collision_free"] = int(ok.sum())
         idx = np.flatnonzero(ok)
-        idx = idx[rank_grasps(T[idx], np.asarray(scores)[idx])]
+        supported = None
+        if target_cloud is not None and cfg.min_support_points > 0:
+            supported = points_between_pads(T[idx], target_cloud, self.gripper, W[idx]) \
+                >= cfg.min_support_points
+            counts["supported"] = int(supported.sum())
+            if cfg.require_support:
+                idx, supported = idx[supported], None
+        was_tried = None if tried is None else np.asarray(tried, bool)[idx]
+        idx = idx[rank_grasps(T[idx], np.asarray(scores)[idx], supported, was_tried)]
         if robot is None or not hasattr(robot, "solve"):          # the floating hand
             return Plan(T[idx[0]], counts, float(W[idx[0]])) if len(idx) else Plan(None, counts)
         for i in idx[:cfg.max_reach_checks]:

@@ -107,6 +107,63 @@ def test_noisy_floor_points_do_not_block_a_low_grasp(env):
     assert task.plan(T[None], np.ones(1), np.vstack([noisy_floor, beside_finger])).T_world_grasp is None
 
 
+def test_points_between_pads_counts_only_the_closing_region():
+    from sim.gripper import GripperGeometry
+    from sim.task import points_between_pads
+    g = GripperGeometry()
+    T = np.eye(4)
+    T[:3, 3] = (0.1, 0.2, 0.3)
+    inside = np.array([[0.0, 0.0, 0.0], [0.019, 0.008, -0.024], [0.0, 0.0, 0.008]])
+    outside = np.array([[0.021, 0.0, 0.0], [0.0, 0.01, 0.0], [0.0, 0.0, -0.03], [0.0, 0.0, 0.01]])
+    pts = np.vstack([inside, outside]) + T[:3, 3]
+    assert points_between_pads(T[None], pts, g, 0.04).tolist() == [3]
+    R = T.copy()
+    R[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]          # turned 90 degrees about the approach
+    # now the pads face along world y: the 1 cm y offset is between them, the 19 mm x one not
+    assert points_between_pads(R[None], pts, g, 0.04).tolist() == [3]
+    assert points_between_pads(R[None], pts[[0, 2, 4]], g, 0.04).tolist() == [3]
+
+
+def test_a_grasp_where_the_target_is_not_seen_is_not_run(env):
+    """A pose turned so that the target's grasps land where none of its observed points are
+    (a mug turned about its axis puts its handle grasps in the air) gives no valid grasp;
+    the same grasp with the target's points between its pads is run."""
+    env.reset(seed=0)
+    task = env.task
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = (0.0, 0.0, task.support.surface_z + 0.05)
+    between = T[:3, 3] + np.array([[0.0, 0.0, 0.0], [0.005, 0.0, 0.002], [-0.005, 0.003, 0.01]])
+    assert task.plan(T[None], np.ones(1), np.zeros((0, 3)), target_cloud=between).T_world_grasp is not None
+    far = between + (0.1, 0.0, 0.0)
+    plan = task.plan(T[None], np.ones(1), np.zeros((0, 3)), target_cloud=far)
+    assert plan.T_world_grasp is None and plan.counts["supported"] == 0
+    assert task.plan(T[None], np.ones(1), np.zeros((0, 3))).T_world_grasp is not None   # no check
+
+
+def test_a_grasp_that_failed_ranks_last(env):
+    from sim.task import same_contacts, turn_about_closing_axis
+    env.reset(seed=0)
+    task = env.task
+    down = np.eye(4)
+    down[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    down[:3, 3] = (0.0, 0.0, task.support.surface_z + 0.05)
+    tilted = turn_about_closing_axis(down[None], np.radians([20.0]))[0, 0]
+    other = down.copy()
+    other[:3, 3] += (0.0, 0.01, 0.0)
+    other = turn_about_closing_axis(other[None], np.radians([10.0]))[0, 0]
+    G = np.stack([down, other])
+    # the same contacts (turned about the closing axis, or fingers swapped) match; 1 cm off not
+    swapped = down.copy()
+    swapped[:3, :2] *= -1
+    assert same_contacts(np.stack([tilted, swapped, other]), down[None]).tolist() == [True, True, False]
+    assert np.allclose(task.plan(G, np.ones(2), np.zeros((0, 3))).T_world_grasp, down)
+    plan = task.plan(G, np.ones(2), np.zeros((0, 3)), tried=np.array([True, False]))
+    assert np.allclose(plan.T_world_grasp, other)
+    plan = task.plan(G[:1], np.ones(1), np.zeros((0, 3)), tried=np.array([True]))
+    assert np.allclose(plan.T_world_grasp, down)                 # the only one: tried again
+
+
 def test_bad_actions_fail_cleanly(env):
     obs, info = env.reset(seed=1)
     oid = int(obs["ids"][0])
