@@ -31,8 +31,9 @@ Action (a dict)::
             in the camera frame, sim.gripper's convention), for model-free baselines
 
 Step: the target's grasp set is moved by the pose, invalid grasps are filtered where the scene
-is believed to be (:mod:`sim.task`), the best one is executed; reward 1 when the target and
-only it is held above the tray through the hold.  ``info``: ``outcome`` ("success" or one of
+is believed to be (:mod:`sim.task`), and so are those whose open finger pads hold none of the
+target's observed points; the best one is executed; reward 1 when the target and only it
+is held above the tray through the hold.  ``info``: ``outcome`` ("success" or one of
 :data:`sim.task.FAILURES`), ``success``, ``failure`` (None on success), ``adds`` (ADD-S of the
 given pose against the truth, metres; None for a grasp action or an invalid pose),
 ``target``, ``plan`` (candidates left after each filter), ``timing`` (simulated seconds; wall
@@ -75,7 +76,7 @@ from sim.objects import load_objects, sample_surface_points, select_objects
 from sim.scene import SceneConfig
 from sim.scene_state import SceneItem, SceneState
 from sim.task import (PickConfig, PickTask, dilate, pickable_fraction, prepare_grasp_sets,
-                      same_contacts, scene_cloud)
+                      scene_cloud)
 
 ENV_ID = "rede/PickClutter-v0"
 ROBOTS = ("hand", "arm")
@@ -365,7 +366,6 @@ class PickClutterEnv(gym.Env):
         self.T_world_cam = overhead_camera(rng, self.cfg, np.array([0.0, 0.0, self._center[2]]))
         self._episode_items = list(state.items)
         self._removed: set[int] = set()
-        self._failed_grasps: dict[int, list[np.ndarray]] = {}   # obj_id -> object-frame grasps
         self.steps = 0
         self.failures_in_row = 0
         t1 = time.perf_counter()
@@ -539,9 +539,6 @@ class PickClutterEnv(gym.Env):
             else:
                 result = self.task.execute(self.robot, plan.T_world_grasp, oid, plan.width)
                 outcome, info["lifted"] = result.outcome, result.lifted
-                if outcome != "success" and kind == 0:
-                    T_obj = invert_rigid(self._world_pose(pose)) @ plan.T_world_grasp
-                    self._failed_grasps.setdefault(oid, []).append(T_obj)
                 physics = True
                 self._park()
                 info["removed"] = self.task.settle()
@@ -581,14 +578,10 @@ class PickClutterEnv(gym.Env):
     def _plan(self, oid: int, pose: np.ndarray, kind: int, with_adds: bool = False):
         T_world = self._world_pose(pose)
         adds = None
-        tried = None
         if kind == 0:
             if with_adds:
                 adds = adds_distance(T_world, self.task.true_pose(oid), self._surface(oid))
             grasps, scores, widths = self.task.candidates(oid, T_world)
-            if self.cfg.pick.avoid_failed_grasps and self._failed_grasps.get(oid):
-                tried = same_contacts(self.task.grasp_sets[oid].T_obj_grasp,
-                                      np.stack(self._failed_grasps[oid]))
         else:
             grasps, scores, widths = T_world[None], np.ones(1), None
         seen = self._ids == oid
@@ -605,7 +598,7 @@ class PickClutterEnv(gym.Env):
             target = scene_cloud(self._depth, self.intrinsics.K, self.T_world_cam,
                                  ~self._masks[seen].any(0), self.cfg.pick.support_voxel)
         robot = self.robot if self.cfg.robot == "arm" else None
-        return self.task.plan(grasps, scores, cloud, robot, widths, target, tried), adds
+        return self.task.plan(grasps, scores, cloud, robot, widths, target), adds
 
     def plan(self, action):
         """The grasp a step with ``action`` would execute, planned from the observation and the

@@ -94,10 +94,7 @@ class PickConfig:
                 "puts handle grasps where nothing is seen"})
     require_support: bool = field(default=True, metadata={
         "help": "run only supported grasps (else they merely rank first)"})
-    avoid_failed_grasps: bool = field(default=True, metadata={
-        "help": "after a failed pick, the grasps with the same contacts on that object (in its "
-                "estimated frame) rank last for the rest of the episode, so that a retry from "
-                "the same estimate tries another grasp"})
+
     support_voxel: float = field(default=0.002, metadata={
         "help": "the target's observed points are thinned to one per this voxel, m"})
 
@@ -329,30 +326,13 @@ def dilate(mask: np.ndarray, pixels: int) -> np.ndarray:
 
 
 def rank_grasps(T_world_grasp: np.ndarray, scores: np.ndarray,
-                supported: np.ndarray | None = None, tried: np.ndarray | None = None
-                ) -> np.ndarray:
+                supported: np.ndarray | None = None) -> np.ndarray:
     """Indices of the grasps, best first: supported by observed points (when ``supported``
-    (G,) bool is given), then not ``tried`` (G,) bool before, then grasp-set score, then the
-    most vertical approach."""
+    (G,) bool is given), then grasp-set score, then the most vertical approach."""
     keys = [approach_angles(T_world_grasp), -np.round(np.asarray(scores, float), 3)]
-    for flag in (tried, None if supported is None else ~np.asarray(supported, bool)):
-        if flag is not None:
-            keys.append(np.asarray(flag, bool))
+    if supported is not None:
+        keys.append(~np.asarray(supported, bool))
     return np.lexsort(tuple(keys))
-
-
-def same_contacts(T_a: np.ndarray, T_b: np.ndarray, position_tol: float = 0.003,
-                  axis_cos: float = 0.95) -> np.ndarray:
-    """Which grasps (G, 4, 4) close on the same contacts as one of ``T_b`` (F, 4, 4), all in
-    one frame: TCPs within ``position_tol`` m and closing axes x parallel or antiparallel
-    (|cos| >= ``axis_cos``), whatever the approach about that axis.  (G,) bool."""
-    T_a = np.asarray(T_a, float).reshape(-1, 4, 4)
-    T_b = np.asarray(T_b, float).reshape(-1, 4, 4)
-    if not len(T_a) or not len(T_b):
-        return np.zeros(len(T_a), bool)
-    near = np.linalg.norm(T_a[:, None, :3, 3] - T_b[None, :, :3, 3], axis=-1) <= position_tol
-    parallel = np.abs(np.einsum("gk,fk->gf", T_a[:, :3, 0], T_b[:, :3, 0])) >= axis_cos
-    return (near & parallel).any(1)
 
 
 def translate(T: np.ndarray, local=None, world=None) -> np.ndarray:
@@ -478,15 +458,13 @@ class PickTask:
         return np.asarray(T_world_obj, float) @ gs.T_obj_grasp, np.asarray(gs.scores, float), opening
 
     def plan(self, T_world_grasps: np.ndarray, scores: np.ndarray, cloud: np.ndarray,
-             robot=None, widths=None, target_cloud: np.ndarray | None = None,
-             tried: np.ndarray | None = None) -> Plan:
+             robot=None, widths=None, target_cloud: np.ndarray | None = None) -> Plan:
         """Filter candidate grasps (G, 4, 4) against the observed ``cloud`` (N, 3) (the scene
         without the target) and the tray's known walls, and pick the best one (see the module
         docstring); the arm (``robot`` with ``solve``) must reach the grasp, its pre-grasp and
         its lift.  With the target's own observed points ``target_cloud`` (M, 3), only the
         grasps whose open pads hold at least ``min_support_points`` of them are kept
-        (``require_support``; else they rank first).  ``tried`` (G,) bool: grasps that failed
-        before, ranked after the others."""
+        (``require_support``; else they rank first)."""
         cfg = self.cfg
         cloud = np.asarray(cloud, float).reshape(-1, 3)
         cloud = np.concatenate([cloud[cloud[:, 2] > self.support.surface_z + cfg.floor_band],
@@ -510,8 +488,7 @@ class PickTask:
             counts["supported"] = int(supported.sum())
             if cfg.require_support:
                 idx, supported = idx[supported], None
-        was_tried = None if tried is None else np.asarray(tried, bool)[idx]
-        idx = idx[rank_grasps(T[idx], np.asarray(scores)[idx], supported, was_tried)]
+        idx = idx[rank_grasps(T[idx], np.asarray(scores)[idx], supported)]
         if robot is None or not hasattr(robot, "solve"):          # the floating hand
             return Plan(T[idx[0]], counts, float(W[idx[0]])) if len(idx) else Plan(None, counts)
         for i in idx[:cfg.max_reach_checks]:

@@ -141,29 +141,6 @@ def test_a_grasp_where_the_target_is_not_seen_is_not_run(env):
     assert task.plan(T[None], np.ones(1), np.zeros((0, 3))).T_world_grasp is not None   # no check
 
 
-def test_a_grasp_that_failed_ranks_last(env):
-    from sim.task import same_contacts, turn_about_closing_axis
-    env.reset(seed=0)
-    task = env.task
-    down = np.eye(4)
-    down[:3, :3] = np.diag([1.0, -1.0, -1.0])
-    down[:3, 3] = (0.0, 0.0, task.support.surface_z + 0.05)
-    tilted = turn_about_closing_axis(down[None], np.radians([20.0]))[0, 0]
-    other = down.copy()
-    other[:3, 3] += (0.0, 0.01, 0.0)
-    other = turn_about_closing_axis(other[None], np.radians([10.0]))[0, 0]
-    G = np.stack([down, other])
-    # the same contacts (turned about the closing axis, or fingers swapped) match; 1 cm off not
-    swapped = down.copy()
-    swapped[:3, :2] *= -1
-    assert same_contacts(np.stack([tilted, swapped, other]), down[None]).tolist() == [True, True, False]
-    assert np.allclose(task.plan(G, np.ones(2), np.zeros((0, 3))).T_world_grasp, down)
-    plan = task.plan(G, np.ones(2), np.zeros((0, 3)), tried=np.array([True, False]))
-    assert np.allclose(plan.T_world_grasp, other)
-    plan = task.plan(G[:1], np.ones(1), np.zeros((0, 3)), tried=np.array([True]))
-    assert np.allclose(plan.T_world_grasp, down)                 # the only one: tried again
-
-
 def test_bad_actions_fail_cleanly(env):
     obs, info = env.reset(seed=1)
     oid = int(obs["ids"][0])

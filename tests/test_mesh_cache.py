@@ -31,6 +31,7 @@ def test_load_mesh_writes_and_then_reads_the_cache(ycb_dir):
     spec = select_objects(load_objects(ycb_dir), ["005_tomato_soup_can"])[0]
     f = mesh_cache.cache_file(default_cache_dir(), spec.mesh_path)
     f.unlink(missing_ok=True)
+    _load_mesh_cached.cache_clear()                              # earlier tests loaded it too
     mtime = os.stat(spec.mesh_path).st_mtime_ns
     first = _load_mesh_cached(str(spec.mesh_path), mtime, 1.0)
     assert f.is_file()
