@@ -134,8 +134,9 @@ def generate_scene_folder(objects: list[ObjectSpec], cfg: DatagenConfig, scene_i
             visib = out.inst[None] == np.arange(len(placed))[:, None, None]
             writer.add_frame(im_id, out.rgb, depth, intr.K, T_cw, obj_ids, T_cw @ T_world_model,
                              out.amodal, visib)
-            t_render, t_noise, t_write = t_render + t2 - t1, t_noise + t3 - t2, \
-                t_write + time.perf_counter() - t3
+            t_render += t2 - t1
+            t_noise += t3 - t2
+            t_write += time.perf_counter() - t3
     total = time.perf_counter() - t0
     return {"scene_id": scene_id, "frames": len(T_wc), "attempts": state.attempts,
             "physics_s": t_phys, "render_s": t_render, "noise_s": t_noise, "write_s": t_write,

@@ -569,14 +569,10 @@ class PickClutterEnv(gym.Env):
             return f"obj_id {oid} is {known}; objects in the tray: {self.task.object_ids}"
         return check_pose(pose)
 
-    def _world_pose(self, pose: np.ndarray) -> np.ndarray:
-        """(4, 4) world pose of a camera-frame pose from an action (rotation orthonormalised)."""
-        pose = np.array(pose, float)
-        pose[:3, :3] = orthonormalize(pose[:3, :3])
-        return self.T_world_cam @ pose
-
     def _plan(self, oid: int, pose: np.ndarray, kind: int, with_adds: bool = False):
-        T_world = self._world_pose(pose)
+        pose = pose.copy()
+        pose[:3, :3] = orthonormalize(pose[:3, :3])
+        T_world = self.T_world_cam @ pose
         adds = None
         if kind == 0:
             if with_adds:
@@ -594,7 +590,7 @@ class PickClutterEnv(gym.Env):
             d, _ = cKDTree(model).query(cloud, distance_upper_bound=self.cfg.pick.target_clearance)
             cloud = cloud[~np.isfinite(d)]
         target = None
-        if kind == 0 and seen.any():
+        if kind == 0 and seen.any() and self.cfg.pick.min_support_points > 0:
             target = scene_cloud(self._depth, self.intrinsics.K, self.T_world_cam,
                                  ~self._masks[seen].any(0), self.cfg.pick.support_voxel)
         robot = self.robot if self.cfg.robot == "arm" else None

@@ -94,7 +94,6 @@ class PickConfig:
                 "puts handle grasps where nothing is seen"})
     require_support: bool = field(default=True, metadata={
         "help": "run only supported grasps (else they merely rank first)"})
-
     support_voxel: float = field(default=0.002, metadata={
         "help": "the target's observed points are thinned to one per this voxel, m"})
 
@@ -172,11 +171,11 @@ def points_between_pads(T_world_grasp: np.ndarray, points: np.ndarray,
     count = np.zeros(len(T), int)
     if not len(pts):
         return count
+    centre = np.array([[0.0, 0.0, (z0 + z1) / 2]])
     for i in range(len(T)):
+        half = np.array([[widths[i] / 2, gripper.pad_half_y, (z1 - z0) / 2]])
         local = (pts - T[i, :3, 3]) @ T[i, :3, :3]
-        count[i] = int(np.count_nonzero((np.abs(local[:, 0]) <= widths[i] / 2)
-                                        & (np.abs(local[:, 1]) <= gripper.pad_half_y)
-                                        & (local[:, 2] >= z0) & (local[:, 2] <= z1)))
+        count[i] = int(np.count_nonzero(points_in_boxes(local, centre, half)))
     return count
 
 

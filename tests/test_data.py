@@ -138,14 +138,19 @@ def test_broken_samples_are_replaced_never_nan(root, tmp_path):
     assert _frame_key(ds[i]) == _frame_key(BOPPoseDataset(broken, "test", CFG, train=True)[i])
 
 
-def test_crop_and_sample_rejects_unusable_input():
-    rng = np.random.default_rng(0)
-    H, W = 60, 80
-    K = fixtures_bop.K
+def _flat_frame(rng, H: int = 60, W: int = 80):
+    """A random (H, W) RGB image, a flat depth of 0.5 m and a 20 x 20 px mask."""
     rgb = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
     depth = np.full((H, W), 0.5, np.float32)
     mask = np.zeros((H, W), bool)
     mask[20:40, 30:50] = True
+    return rgb, depth, mask
+
+
+def test_crop_and_sample_rejects_unusable_input():
+    rng = np.random.default_rng(0)
+    K = fixtures_bop.K
+    rgb, depth, mask = _flat_frame(rng)
     cfg = DataConfig(num_points=50, crop_size=16, min_valid_points=1)
     assert crop_and_sample(rgb, depth, np.zeros_like(mask), K, cfg, rng) is None
     assert crop_and_sample(rgb, np.zeros_like(depth), mask, K, cfg, rng) is None
@@ -271,13 +276,9 @@ def test_bad_data_config_is_a_config_error():
 
 def test_verify_points_carry_full_resolution_colours_of_mask_pixels():
     rng = np.random.default_rng(0)
-    H, W = 60, 80
     K = fixtures_bop.K
-    rgb = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
-    depth = np.full((H, W), 0.5, np.float32)
+    rgb, depth, mask = _flat_frame(rng)
     depth[:, 40:] = 0.6
-    mask = np.zeros((H, W), bool)
-    mask[20:40, 30:50] = True
     plain = crop_and_sample(rgb, depth, mask, K, DataConfig(num_points=50, crop_size=16), rng)
     assert "verify_points" not in plain
     out = crop_and_sample(rgb, depth, mask, K, DataConfig(num_points=50, crop_size=16,
