@@ -32,11 +32,13 @@ Action (a dict)::
 
 Step: the target's grasp set is moved by the pose, invalid grasps are filtered where the scene
 is believed to be (:mod:`sim.task`), and so are those whose open finger pads hold none of the
-target's observed points; the best one is executed; reward 1 when the target and only it
+target's observed points; the best one is moved onto the observed target near its pads
+(:func:`sim.task.refine_grasp_offset`) and executed; reward 1 when the target and only it
 is held above the tray through the hold.  ``info``: ``outcome`` ("success" or one of
 :data:`sim.task.FAILURES`), ``success``, ``failure`` (None on success), ``adds`` (ADD-S of the
 given pose against the truth, metres; None for a grasp action or an invalid pose),
-``target``, ``plan`` (candidates left after each filter), ``timing`` (simulated seconds; wall
+``target``, ``plan`` (candidates left after each filter; ``refined_mm``: how far the
+chosen grasp was moved), ``timing`` (simulated seconds; wall
 seconds too with ``wall_clock_info``), ``objects_left``, ``removed`` and ``true_poses``
 {obj_id: T_cam_model (4, 4)} of the objects in the tray - the ground truth, documented for
 oracle pose sources (SceneReplica-style), never needed by a real agent.
@@ -72,7 +74,7 @@ from sim.camera import CameraIntrinsics, look_at
 from sim.config import ConfigError, from_dict
 from sim.errors import UserError
 from sim.grasps import GraspConfig, load_or_build_grasps
-from sim.objects import load_objects, sample_surface_points, select_objects
+from sim.objects import load_objects, sample_surface, sample_surface_points, select_objects
 from sim.scene import SceneConfig
 from sim.scene_state import SceneItem, SceneState
 from sim.task import (PickConfig, PickTask, dilate, pickable_fraction, prepare_grasp_sets,
@@ -315,6 +317,7 @@ class PickClutterEnv(gym.Env):
         self.task: PickTask | None = None
         self._renderer = None
         self._points: dict[int, np.ndarray] = {}
+        self._dense: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._frames: list[np.ndarray] | None = None
 
     # ---- life cycle
@@ -589,12 +592,17 @@ class PickClutterEnv(gym.Env):
             model = self._surface(oid) @ T_world[:3, :3].T + T_world[:3, 3]
             d, _ = cKDTree(model).query(cloud, distance_upper_bound=self.cfg.pick.target_clearance)
             cloud = cloud[~np.isfinite(d)]
-        target = None
-        if kind == 0 and seen.any() and self.cfg.pick.min_support_points > 0:
+        pick = self.cfg.pick
+        target = surface = None
+        if kind == 0 and seen.any() and (pick.min_support_points > 0 or pick.refine_shift > 0):
             target = scene_cloud(self._depth, self.intrinsics.K, self.T_world_cam,
-                                 ~self._masks[seen].any(0), self.cfg.pick.support_voxel)
+                                 ~self._masks[seen].any(0), pick.support_voxel)
+            if pick.refine_shift > 0:
+                pts, normals = self._dense_surface(oid)
+                surface = (pts @ T_world[:3, :3].T + T_world[:3, 3], normals @ T_world[:3, :3].T)
         robot = self.robot if self.cfg.robot == "arm" else None
-        return self.task.plan(grasps, scores, cloud, robot, widths, target), adds
+        return self.task.plan(grasps, scores, cloud, robot, widths, target, surface,
+                              self.T_world_cam[:3, 3]), adds
 
     def plan(self, action):
         """The grasp a step with ``action`` would execute, planned from the observation and the
@@ -614,6 +622,12 @@ class PickClutterEnv(gym.Env):
                 "masks": self._masks.copy(), "ids": self._ids.copy(),
                 "K": self.intrinsics.K.astype(np.float32),
                 "camera_pose": self.T_world_cam.astype(np.float32)}
+
+    def _dense_surface(self, oid: int) -> tuple[np.ndarray, np.ndarray]:
+        if oid not in self._dense:
+            pts, normals = sample_surface(self.specs[oid], self.cfg.pick.refine_surface_points)
+            self._dense[oid] = (pts.astype(np.float64), normals.astype(np.float64))
+        return self._dense[oid]
 
     def _surface(self, oid: int) -> np.ndarray:
         if oid not in self._points:

@@ -159,10 +159,16 @@ def sample_surface_points(spec: ObjectSpec, n: int, seed: int = 0) -> np.ndarray
 
     Deterministic: the same ``(spec, n, seed)`` gives the same points.
     """
+    return sample_surface(spec, n, seed)[0]
+
+
+def sample_surface(spec: ObjectSpec, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Points (n, 3) float32 on the visual surface of ``spec`` (metres, area-uniform) and the
+    outward normals (n, 3) of the faces they lie on; deterministic in ``(spec, n, seed)``."""
     import trimesh
     mesh = load_mesh(spec)
-    pts, _ = trimesh.sample.sample_surface(mesh, int(n), seed=seed)
-    return np.asarray(pts, dtype=np.float32)
+    pts, faces = trimesh.sample.sample_surface(mesh, int(n), seed=seed)
+    return np.asarray(pts, dtype=np.float32), np.asarray(mesh.face_normals[faces], np.float32)
 
 
 def object_diameter(spec: ObjectSpec) -> float:

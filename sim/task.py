@@ -16,7 +16,11 @@ hand boxes (swept back to the pre-grasp) would hit the scene *as observed* - the
 cloud without the target's own mask pixels - or reach below the tray floor, or that the robot
 cannot reach, or whose open finger pads hold none of the target's own observed points (a grasp
 on a handle that the estimate put where nothing is seen), are dropped; the best remaining one
-(grasp-set score, then verticality) is run.
+(grasp-set score, then verticality) is run, after a local refinement: it is moved by the
+translation that aligns the estimated model's camera-facing surface near its pads with the
+target's observed points there (:func:`refine_grasp_offset`, at most ``refine_shift``), since
+a narrow pinch is lost to a few millimetres of error at a handle or rim that the pose's
+overall fit does not show.
 
 Execution (:meth:`PickTask.execute`): pre-grasp ``pregrasp_distance`` back along the approach
 (the floating hand is put there, the arm moves there), approach, close, lift ``lift_height``
@@ -96,6 +100,21 @@ class PickConfig:
         "help": "run only supported grasps (else they merely rank first)"})
     support_voxel: float = field(default=0.002, metadata={
         "help": "the target's observed points are thinned to one per this voxel, m"})
+    refine_shift: float = field(default=0.006, metadata={
+        "help": "local grasp refinement: the chosen grasp may move by up to this much (m) to "
+                "align the estimated model's camera-facing surface near the pads with the "
+                "target's observed points there (0: off; see refine_grasp_offset)"})
+    refine_region: float = field(default=0.01, metadata={
+        "help": "local grasp refinement: observed points within this margin (m) of the pads' "
+                "box take part"})
+    refine_pair_distance: float = field(default=0.005, metadata={
+        "help": "local grasp refinement: observed / model point pairs farther apart (m) are "
+                "left out"})
+    refine_min_points: int = field(default=10, metadata={
+        "help": "local grasp refinement: fewer observed points near the pads leave the grasp "
+                "as it is"})
+    refine_surface_points: int = field(default=20000, metadata={
+        "help": "local grasp refinement: model surface samples (with normals) per object"})
 
     def __post_init__(self):
         if not 0 < self.max_approach_angle_deg <= 180:
@@ -106,7 +125,8 @@ class PickConfig:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)!r}")
         for name in ("hold_seconds", "collision_margin", "floor_clearance", "mask_dilation_px",
-                     "target_clearance", "min_support_points", "support_voxel"):
+                     "target_clearance", "min_support_points", "support_voxel",
+                     "refine_shift", "refine_region", "refine_min_points"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if int(self.approach_variants) != self.approach_variants or self.approach_variants < 0:
@@ -114,6 +134,9 @@ class PickConfig:
                               f"{self.approach_variants!r}")
         if not 0 < self.variant_score <= 1:
             raise ConfigError(f"variant_score must be in (0, 1], got {self.variant_score!r}")
+        for name in ("refine_pair_distance", "refine_surface_points"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if int(self.max_reach_checks) != self.max_reach_checks or self.max_reach_checks < 1:
             raise ConfigError(f"max_reach_checks must be an integer >= 1, got "
                               f"{self.max_reach_checks!r}")
@@ -177,6 +200,63 @@ def points_between_pads(T_world_grasp: np.ndarray, points: np.ndarray,
         local = (pts - T[i, :3, 3]) @ T[i, :3, :3]
         count[i] = int(np.count_nonzero(points_in_boxes(local, centre, half)))
     return count
+
+
+def refine_grasp_offset(T_world_grasp: np.ndarray, observed: np.ndarray, surface: np.ndarray,
+                        normals: np.ndarray, camera: np.ndarray,
+                        gripper: GripperGeometry | None = None, width: float = MAX_WIDTH,
+                        region: float = 0.01, pair_distance: float = 0.005,
+                        max_shift: float = 0.006, min_points: int = 10,
+                        iterations: int = 8) -> np.ndarray:
+    """World translation (3,) that moves one grasp (4, 4) onto the target as it is observed.
+
+    A pose estimate that is right within a millimetre or two on the whole object can still be
+    a few millimetres off at a handle or a rim far from its centre, which is where a narrow
+    pinch grasp lands.  This is a translation-only ICP restricted to the grasp: the target's
+    observed points ``observed`` (N, 3) in the box spanned by the open pads (``width`` apart)
+    grown by ``region``, paired with their nearest ``surface`` samples (S, 3) of the
+    *estimated* model that face the ``camera`` (position (3,); ``normals`` (S, 3) outward)
+    and lie in the same box grown by ``max_shift``; pairs farther apart than
+    ``pair_distance`` are left out.  The offset's norm is capped at ``max_shift``; fewer than
+    ``min_points`` observed points or pairs give zeros.  All in world coordinates, metres.
+    """
+    gripper = gripper or GripperGeometry()
+    T = np.asarray(T_world_grasp, float)
+    z0, z1 = gripper.pad_z
+    centre = np.array([[0.0, 0.0, (z0 + z1) / 2]])
+    half = np.array([[width / 2, gripper.pad_half_y, (z1 - z0) / 2]])
+
+    def near(points, margin):
+        local = (np.asarray(points, float).reshape(-1, 3) - T[:3, 3]) @ T[:3, :3]
+        return points_in_boxes(local, centre, half, margin)
+
+    zero = np.zeros(3)
+    P = np.asarray(observed, float).reshape(-1, 3)
+    P = P[near(P, region)]
+    if len(P) < min_points or max_shift <= 0:
+        return zero
+    S = np.asarray(surface, float).reshape(-1, 3)
+    facing = np.einsum("ij,ij->i", np.asarray(normals, float).reshape(-1, 3),
+                       np.asarray(camera, float) - S) > 0
+    S = S[facing & near(S, region + max_shift)]
+    if len(S) < min_points:
+        return zero
+    from scipy.spatial import cKDTree
+    tree = cKDTree(S)
+    delta = zero
+    for _ in range(iterations):
+        d, j = tree.query(P - delta, distance_upper_bound=pair_distance)
+        ok = np.isfinite(d)
+        if ok.sum() < min_points:
+            break
+        step = np.mean(P[ok] - delta - S[j[ok]], axis=0)
+        delta = delta + step
+        norm = float(np.linalg.norm(delta))
+        if norm > max_shift:
+            delta = delta * (max_shift / norm)
+        if np.linalg.norm(step) < 1e-5:
+            break
+    return delta
 
 
 def hand_below(T_world_grasp: np.ndarray, z_floor: float,
@@ -457,13 +537,19 @@ class PickTask:
         return np.asarray(T_world_obj, float) @ gs.T_obj_grasp, np.asarray(gs.scores, float), opening
 
     def plan(self, T_world_grasps: np.ndarray, scores: np.ndarray, cloud: np.ndarray,
-             robot=None, widths=None, target_cloud: np.ndarray | None = None) -> Plan:
+             robot=None, widths=None, target_cloud: np.ndarray | None = None,
+             target_surface: tuple[np.ndarray, np.ndarray] | None = None,
+             camera: np.ndarray | None = None) -> Plan:
         """Filter candidate grasps (G, 4, 4) against the observed ``cloud`` (N, 3) (the scene
         without the target) and the tray's known walls, and pick the best one (see the module
         docstring); the arm (``robot`` with ``solve``) must reach the grasp, its pre-grasp and
         its lift.  With the target's own observed points ``target_cloud`` (M, 3), only the
         grasps whose open pads hold at least ``min_support_points`` of them are kept
-        (``require_support``; else they rank first)."""
+        (``require_support``; else they rank first).  With the estimated model's surface
+        ``target_surface`` (points (S, 3), outward normals (S, 3), world frame, at the
+        estimated pose) and the ``camera`` position (3,) too, the chosen grasp is moved by
+        :func:`refine_grasp_offset` (``refine_shift``), unless the moved hand would hit the
+        scene; ``counts["refined_mm"]`` says by how much."""
         cfg = self.cfg
         cloud = np.asarray(cloud, float).reshape(-1, 3)
         cloud = np.concatenate([cloud[cloud[:, 2] > self.support.surface_z + cfg.floor_band],
@@ -488,10 +574,27 @@ class PickTask:
             if cfg.require_support:
                 idx, supported = idx[supported], None
         idx = idx[rank_grasps(T[idx], np.asarray(scores)[idx], supported)]
+
+        def refined(i: int) -> np.ndarray:
+            if target_surface is None or camera is None or target_cloud is None \
+                    or cfg.refine_shift <= 0:
+                return T[i]
+            delta = refine_grasp_offset(T[i], target_cloud, target_surface[0], target_surface[1],
+                                        camera, self.gripper, float(W[i]), cfg.refine_region,
+                                        cfg.refine_pair_distance, cfg.refine_shift,
+                                        cfg.refine_min_points)
+            moved = translate(T[i], world=delta)
+            if hand_below(moved[None], floor, self.gripper, W[i])[0] or hand_hits_points(
+                    moved[None], cloud, self.gripper, W[i], cfg.pregrasp_distance,
+                    cfg.collision_margin)[0]:
+                delta, moved = np.zeros(3), T[i]
+            counts["refined_mm"] = round(float(np.linalg.norm(delta)) * 1000, 2)
+            return moved
+
         if robot is None or not hasattr(robot, "solve"):          # the floating hand
-            return Plan(T[idx[0]], counts, float(W[idx[0]])) if len(idx) else Plan(None, counts)
+            return Plan(refined(idx[0]), counts, float(W[idx[0]])) if len(idx) else Plan(None, counts)
         for i in idx[:cfg.max_reach_checks]:
-            goal, _, err = robot.solve(T[i], allow_flip=True)       # the twin the arm fits
+            goal, _, err = robot.solve(refined(i), allow_flip=True)   # the twin the arm fits
             pre = translate(goal, local=(0, 0, -cfg.pregrasp_distance))
             lift = translate(goal, world=(0, 0, cfg.lift_height))
             if err <= self.reach_tolerance and all(

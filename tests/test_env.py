@@ -124,6 +124,56 @@ def test_points_between_pads_counts_only_the_closing_region():
     assert points_between_pads(R[None], pts[[0, 2, 4]], g, 0.04).tolist() == [3]
 
 
+def _wall(thickness=0.0026, n=40):
+    """Both faces of a thin wall (a mug's rim) across the pads of a grasp at the origin:
+    points (M, 3) and outward normals (M, 3), the faces at x = +-thickness / 2."""
+    y, z = np.meshgrid(np.linspace(-0.02, 0.02, n), np.linspace(-0.03, 0.01, n))
+    face = np.stack([np.zeros(y.size), y.ravel(), z.ravel()], 1)
+    front, back = face + (thickness / 2, 0, 0), face - (thickness / 2, 0, 0)
+    normals = np.repeat([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]], len(face), axis=0)
+    return np.vstack([front, back]), normals
+
+
+def test_local_grasp_refinement_moves_the_grasp_onto_the_observed_wall():
+    """The observed wall is 1.5 mm behind where the estimate put it, more than half its
+    thickness: only the camera-facing model surface pairs with the observed (front) points,
+    so the grasp moves the full 1.5 mm, not 1.1 mm the other way onto the back face."""
+    from sim.task import refine_grasp_offset
+    model, normals = _wall()
+    camera = np.array([0.5, 0.0, -0.3])
+    true_shift = np.array([-0.0015, 0.0, 0.0])
+    observed = model[:len(model) // 2][::3] + true_shift + (0, 0.0003, 0.0002)   # other samples
+    delta = refine_grasp_offset(np.eye(4), observed, model, normals, camera, width=0.033)
+    assert np.allclose(delta, true_shift, atol=3e-4)
+    # capped, and nothing to go on gives no move
+    capped = refine_grasp_offset(np.eye(4), observed, model, normals, camera, width=0.033,
+                                 max_shift=0.001)
+    assert np.linalg.norm(capped) == pytest.approx(0.001, abs=1e-9)
+    assert not refine_grasp_offset(np.eye(4), observed[:5], model, normals, camera,
+                                   width=0.033).any()
+    far = observed + (0.0, 0.0, 0.2)            # nowhere near the pads
+    assert not refine_grasp_offset(np.eye(4), far, model, normals, camera, width=0.033).any()
+
+
+def test_refinement_in_the_env_undoes_a_pose_error_at_the_grasp(env):
+    """With the true pose the chosen grasp hardly moves; with the pose 3 mm off along that
+    grasp's closing axis, the same grasp is refined back to within 1 mm of it."""
+    from sim.pose_sources import make_action
+    obs, info = env.reset(seed=3)
+    truth = OraclePoseSource().estimate(obs, info)
+    oid = next(i for i in truth if env.plan(make_action(i, *truth[i])).T_world_grasp is not None)
+    T, _ = truth[oid]
+    plan = env.plan(make_action(oid, T, 1.0))
+    assert plan.counts["refined_mm"] < 0.5
+    G = plan.T_world_grasp
+    wrong = T.copy()
+    wrong[:3, 3] += env.T_world_cam[:3, :3].T @ (0.003 * G[:3, 0])   # world shift -> camera
+    moved = env.plan(make_action(oid, wrong, 1.0))
+    assert np.allclose(moved.T_world_grasp[:3, :3], G[:3, :3])        # the same grasp
+    assert moved.counts["refined_mm"] > 1.5
+    assert abs((moved.T_world_grasp[:3, 3] - G[:3, 3]) @ G[:3, 0]) < 0.001
+
+
 def test_a_grasp_where_the_target_is_not_seen_is_not_run(env):
     """A pose turned so that the target's grasps land where none of its observed points are
     (a mug turned about its axis puts its handle grasps in the air) gives no valid grasp;
