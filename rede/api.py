@@ -51,7 +51,7 @@ from torch import Tensor
 from rede.checkpoint import CheckpointError, load_checkpoint, object_table_from_dict, \
     refiner_from_state
 from rede.data import DataConfig, crop_and_sample
-from rede.doe import DEFAULT_TEMPERATURE, METHODS, PoseEstimate, candidate_residuals, \
+from rede.doe import INFERENCE_TEMPERATURE, METHODS, PoseEstimate, candidate_residuals, \
     estimate_pose
 from rede.keypoints import ObjectTable
 from rede.network import NetworkConfig, REDENet
@@ -72,8 +72,10 @@ class EstimatorSettings:
     method: str = field(default="doe", metadata={
         "help": "pose solver: DOE solver bank, one SVD over all keypoints, or RANSAC",
         "choices": METHODS})
-    temperature: float = field(default=DEFAULT_TEMPERATURE, metadata={
-        "help": "softmax temperature of the DOE candidate weights, metres"})
+    temperature: float = field(default=INFERENCE_TEMPERATURE, metadata={
+        "help": "softmax temperature of the DOE candidate weights, metres (the default, "
+                "0.1 mm, is close to picking the best-explaining candidate; training uses "
+                "2 mm: rede.doe.INFERENCE_TEMPERATURE)"})
     doe_keypoints: bool = field(default=True, metadata={
         "help": "confidence-weighted keypoints (off: plain mean of the votes)"})
     n_residual_points: Optional[int] = field(default=128, metadata={
