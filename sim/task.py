@@ -181,25 +181,32 @@ def hand_hits_points(T_world_grasp: np.ndarray, points: np.ndarray,
     return hit
 
 
+def between_pads(T_world_grasp: np.ndarray, points: np.ndarray,
+                 gripper: GripperGeometry | None = None, width: float = MAX_WIDTH,
+                 margin: float = 0.0) -> np.ndarray:
+    """Which of ``points`` (N, 3) (world frame) lie between the finger pads of one grasp
+    (4, 4) opened ``width``: in the box spanned by the pads (TCP frame |x| <= width / 2,
+    |y| <= pad half width, z over the pad's extent), grown by ``margin``.  (N,) bool."""
+    gripper = gripper or GripperGeometry()
+    T = np.asarray(T_world_grasp, float)
+    z0, z1 = gripper.pad_z
+    local = (np.asarray(points, float).reshape(-1, 3) - T[:3, 3]) @ T[:3, :3]
+    return points_in_boxes(local, np.array([[0.0, 0.0, (z0 + z1) / 2]]),
+                           np.array([[width / 2, gripper.pad_half_y, (z1 - z0) / 2]]), margin)
+
+
 def points_between_pads(T_world_grasp: np.ndarray, points: np.ndarray,
                         gripper: GripperGeometry | None = None, width=MAX_WIDTH) -> np.ndarray:
-    """How many of ``points`` (N, 3) (world frame) lie between the finger pads of each grasp
-    (G, 4, 4) opened ``width`` (scalar or (G,)): in the box spanned by the pads (TCP frame
-    |x| <= width / 2, |y| <= pad half width, z over the pad's extent).  (G,) int."""
-    gripper = gripper or GripperGeometry()
+    """How many of ``points`` (N, 3) (world frame) lie between the finger pads
+    (:func:`between_pads`) of each grasp (G, 4, 4) opened ``width`` (scalar or (G,)).
+    (G,) int."""
     T = np.asarray(T_world_grasp, float).reshape(-1, 4, 4)
     widths = np.broadcast_to(np.asarray(width, float), (len(T),))
     pts = np.asarray(points, float).reshape(-1, 3)
-    z0, z1 = gripper.pad_z
-    count = np.zeros(len(T), int)
     if not len(pts):
-        return count
-    centre = np.array([[0.0, 0.0, (z0 + z1) / 2]])
-    for i in range(len(T)):
-        half = np.array([[widths[i] / 2, gripper.pad_half_y, (z1 - z0) / 2]])
-        local = (pts - T[i, :3, 3]) @ T[i, :3, :3]
-        count[i] = int(np.count_nonzero(points_in_boxes(local, centre, half)))
-    return count
+        return np.zeros(len(T), int)
+    return np.array([np.count_nonzero(between_pads(T[i], pts, gripper, widths[i]))
+                     for i in range(len(T))], int).reshape(len(T))
 
 
 def refine_grasp_offset(T_world_grasp: np.ndarray, observed: np.ndarray, surface: np.ndarray,
@@ -220,25 +227,17 @@ def refine_grasp_offset(T_world_grasp: np.ndarray, observed: np.ndarray, surface
     ``pair_distance`` are left out.  The offset's norm is capped at ``max_shift``; fewer than
     ``min_points`` observed points or pairs give zeros.  All in world coordinates, metres.
     """
-    gripper = gripper or GripperGeometry()
-    T = np.asarray(T_world_grasp, float)
-    z0, z1 = gripper.pad_z
-    centre = np.array([[0.0, 0.0, (z0 + z1) / 2]])
-    half = np.array([[width / 2, gripper.pad_half_y, (z1 - z0) / 2]])
-
-    def near(points, margin):
-        local = (np.asarray(points, float).reshape(-1, 3) - T[:3, 3]) @ T[:3, :3]
-        return points_in_boxes(local, centre, half, margin)
-
     zero = np.zeros(3)
+    if max_shift <= 0:
+        return zero
     P = np.asarray(observed, float).reshape(-1, 3)
-    P = P[near(P, region)]
-    if len(P) < min_points or max_shift <= 0:
+    P = P[between_pads(T_world_grasp, P, gripper, width, region)]
+    if len(P) < min_points:
         return zero
     S = np.asarray(surface, float).reshape(-1, 3)
     facing = np.einsum("ij,ij->i", np.asarray(normals, float).reshape(-1, 3),
                        np.asarray(camera, float) - S) > 0
-    S = S[facing & near(S, region + max_shift)]
+    S = S[facing & between_pads(T_world_grasp, S, gripper, width, region + max_shift)]
     if len(S) < min_points:
         return zero
     from scipy.spatial import cKDTree
