@@ -6,8 +6,11 @@ some tens of degrees).  When the network's rotation is far off but its translati
 
 1. seeds ``H`` pose hypotheses around the estimate: its rotation composed with the 24
    rotations of the cube group in the model's principal axes (the flips and quarter turns a
-   box-like or can-like shape allows) and ``n_random`` fixed random rotations, all about the
-   model's bounding-box centre, which stays where the estimate put it;
+   box-like or can-like shape allows), those composed with turns about each principal axis
+   in steps of 360 / ``axial_steps`` degrees (a turn that shape alone does not fix, such as
+   a can's about its axis, is not found by ICP, and coarse steps of 90 degrees leave up to
+   45 degrees for it), and ``n_random`` fixed random rotations, all about the model's
+   bounding-box centre, which stays where the estimate put it;
 2. runs a coarse ICP from every hypothesis at once (``coarse_points`` scene points against
    ``coarse_model_points`` model points);
 3. verifies each converged hypothesis against the observation with three terms, combined as
@@ -37,9 +40,14 @@ estimator asks for them when multi-start is on), else the network's scene points
 colours from the resized crop.  Model colours come from the texture at the dense surface
 samples (:func:`rede.keypoints.texture_colors_at`).  On 300 validation samples of the
 shipped model, full-resolution points and coloured ICP took ADD(-S) AUC from 74.7 to 76.3.
-(on the test split, 77.2 to 79.7).  The search, not the score, limits it: in 30 of the 34
+(on the test split, 77.2 to 79.7).  The search, not the score, limited it: in 30 of the 34
 failures among 96 validation samples the true pose (after ICP) scored higher than the chosen
-one.
+one, and among 150 validation samples of the master chef can, cracker box and mug, 64 of the
+73 failures had no converged coarse hypothesis within 15 degrees of the truth.  Turns about
+the principal axes in 30-degree steps (``axial_steps`` 12), with the 24 best coarse
+hypotheses refined instead of 8 and 64 coarse scene points instead of 128, took those three
+objects from 59.9 to 78.7 ADD(-S) AUC and the mean over the 21 objects on 300 validation
+samples from 81.4 to 87.6, at 1.9 s per object instead of 0.9 (one thread).
 
 Everything is batched over objects ``B`` and hypotheses ``H``; costs ~``B * H * coarse
 points * coarse model points`` distances per coarse iteration.
@@ -67,15 +75,18 @@ class MultiStartConfig:
     """Hypotheses, coarse ICP and verification weights of :func:`multi_start_icp`."""
     n_random: int = field(default=48, metadata={
         "help": "random start rotations added to the 24 cube-group rotations"})
+    axial_steps: int = field(default=12, metadata={
+        "help": "the cube-group starts are also turned about each principal axis in steps "
+                "of 360/axial_steps degrees (a multiple of 4; 4 or 0: the cube group alone)"})
     seed: int = field(default=0, metadata={"help": "seed of the random start rotations"})
-    coarse_points: int = field(default=128, metadata={
+    coarse_points: int = field(default=64, metadata={
         "help": "scene points per hypothesis in the coarse ICP"})
     coarse_model_points: int = field(default=256, metadata={
         "help": "model points per hypothesis in the coarse ICP"})
     coarse_iterations: int = field(default=15, metadata={"help": "coarse ICP iterations"})
     max_distance: float = field(default=0.03, metadata={
         "help": "coarse ICP rejection distance at the first iteration, metres"})
-    top: int = field(default=8, metadata={
+    top: int = field(default=24, metadata={
         "help": "best-verified hypotheses refined with the full ICP"})
     verify_points: int = field(default=1024, metadata={
         "help": "mask points (full-resolution colours) that verification and coloured ICP "
@@ -116,6 +127,9 @@ class MultiStartConfig:
                 and self.free_space_margin > 0):
             raise ConfigError("multi-start: inlier_distance, colour_distance, max_distance and "
                               "free_space_margin must be > 0")
+        if self.axial_steps < 0 or self.axial_steps % 4:
+            raise ConfigError(f"multi-start: axial_steps must be 0 or a multiple of 4, got "
+                              f"{self.axial_steps}")
         if self.erode < 1 or self.erode % 2 == 0:
             raise ConfigError(f"multi-start: erode must be an odd number >= 1, got {self.erode}")
 
@@ -134,12 +148,26 @@ def cube_rotations(dtype=torch.float64) -> Tensor:
     return torch.tensor(np.array(mats), dtype=dtype)
 
 
-def start_rotations(n_random: int, seed: int = 0, dtype=torch.float64) -> tuple[Tensor, Tensor]:
-    """-> (cube group (24, 3, 3), ``n_random`` fixed random rotations (n_random, 3, 3))."""
+def axial_rotations(steps: int, dtype=torch.float64) -> Tensor:
+    """The cube group composed with turns about each coordinate axis by ``360 k / steps``
+    degrees, ``0 < k < steps / 4`` (multiples of 90 are the cube group's own):
+    -> (24 * 3 * (steps / 4 - 1), 3, 3); empty for ``steps`` <= 4."""
+    cube = cube_rotations(dtype)
+    turns = [roma.rotvec_to_rotmat(torch.eye(3, dtype=dtype)[axis] * (2 * np.pi * k / steps))
+             for axis in range(3) for k in range(1, steps // 4)]
+    if not turns:
+        return torch.zeros(0, 3, 3, dtype=dtype)
+    return (cube.unsqueeze(0) @ torch.stack(turns).unsqueeze(1)).reshape(-1, 3, 3)
+
+
+def start_rotations(n_random: int, seed: int = 0, dtype=torch.float64,
+                    axial_steps: int = 0) -> tuple[Tensor, Tensor]:
+    """-> (cube group and its :func:`axial_rotations` (24 + A, 3, 3), identity first;
+    ``n_random`` fixed random rotations (n_random, 3, 3))."""
     gen = torch.Generator().manual_seed(int(seed))
     rand = roma.random_rotmat(int(n_random), generator=gen, dtype=dtype) if n_random else \
         torch.zeros(0, 3, 3, dtype=dtype)
-    return cube_rotations(dtype), rand
+    return torch.cat([cube_rotations(dtype), axial_rotations(axial_steps, dtype)]), rand
 
 
 def principal_axes(points: Tensor) -> Tensor:
@@ -373,7 +401,7 @@ def multi_start_icp(R: Tensor, t: Tensor, obj_ids, scene: Tensor, colours: Tenso
     R, t, scene, model_points = R.to(dtype), t.to(dtype), scene.to(dtype), model_points.to(dtype)
     colours = colours.to(dtype)
     B, N = scene.shape[:2]
-    cube, rand = start_rotations(cfg.n_random, cfg.seed, dtype)
+    cube, rand = start_rotations(cfg.n_random, cfg.seed, dtype, cfg.axial_steps)
     Rh, th = seed_hypotheses(R, t, centre.to(dtype), principal_axes(model_points), cube, rand)
     H = Rh.shape[1]
 

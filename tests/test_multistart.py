@@ -3,6 +3,7 @@ import math
 
 import numpy as np
 import pytest
+import roma
 import torch
 
 from rede import multistart as ms
@@ -75,6 +76,33 @@ def test_cube_rotations_form_the_rotation_group_of_the_cube():
             assert tuple((a @ b).flatten().round().int().tolist()) in flat
 
 
+def test_axial_starts_turn_the_cube_group_about_each_axis_in_fine_steps():
+    A = ms.axial_rotations(12)
+    assert A.shape == (24 * 3 * 2, 3, 3)
+    assert torch.allclose(A @ A.transpose(-1, -2), torch.eye(3, dtype=A.dtype).expand_as(A))
+    G = torch.cat([ms.cube_rotations(), A])
+    gap = lambda R: torch.rad2deg(roma.rotmat_geodesic_distance(G, R.expand_as(G))).min().item()
+    assert min(gap(g) for g in G[1:]) == pytest.approx(0.0, abs=1e-6)      # sanity of gap
+    pairwise = torch.rad2deg(roma.rotmat_geodesic_distance(G[:, None], G[None]))
+    assert (pairwise + 360 * torch.eye(len(G), dtype=G.dtype)).min().item() > 29   # distinct
+    # every turn about a principal axis, after any flip, has a start within 15 degrees;
+    # the cube group alone leaves up to 45
+    rng = np.random.default_rng(0)
+    for axis in range(3):
+        for theta in rng.uniform(0, 360, 8):
+            R = ms.cube_rotations()[rng.integers(24)] @ torch.tensor(
+                _rot(np.eye(3)[axis], theta))
+            assert gap(R) <= 15.0 + 1e-6
+    cube_gap = torch.rad2deg(roma.rotmat_geodesic_distance(
+        ms.cube_rotations(), torch.tensor(_rot([0.0, 0.0, 1.0], 45.0)).expand(24, 3, 3))).min()
+    assert cube_gap.item() == pytest.approx(45.0)
+    assert ms.axial_rotations(4).shape == (0, 3, 3)
+    cube, _ = ms.start_rotations(0, axial_steps=12)
+    assert cube.shape[0] == 24 + len(A) and torch.allclose(cube[0], torch.eye(3, dtype=A.dtype))
+    with pytest.raises(ConfigError, match="axial_steps"):
+        ms.MultiStartConfig(axial_steps=10)
+
+
 def test_hypotheses_keep_the_centre_in_place():
     R = torch.tensor(_rot([0.0, 0.0, 1.0], 30))[None]
     t = torch.tensor([[0.1, 0.0, 0.5]], dtype=torch.float64)
@@ -135,7 +163,7 @@ def test_multi_start_recovers_a_flipped_pose_that_icp_cannot(box):
                                     torch.zeros(1, 3, dtype=torch.float64), surfaces, depth, K,
                                     box_px, ms.MultiStartConfig(n_random=8))
     assert add(R, t, R_true, t_true, model).item() < 0.005
-    assert info["hypotheses"] == 32 and info["colour"].item() > 0.6   # green is flat: 0
+    assert info["hypotheses"] == 24 + 144 + 8 and info["colour"].item() > 0.6   # green is flat: 0
 
     # without colours the two ends are equally good: the verification cannot choose
     grey = ms.SurfaceIndex({7: (box["surface"], None)})
