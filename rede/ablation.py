@@ -12,7 +12,7 @@ inference path of the API, nothing re-implemented here):
   available, ``null`` in the JSON, for a checkpoint without one);
 - "+ ICP": plus point-to-point ICP on the object's depth points (after the refiner when the
   checkpoint has one);
-- "+ multi-start ICP": instead of that ICP, ICP from 72 start rotations around the pose and
+- "+ multi-start ICP": instead of that ICP, ICP from 216 start rotations around the pose and
   the hypothesis that best explains the crop's depth and colour (:mod:`rede.multistart`).
 
 Columns: ADD-S AUC, ADD(-S) AUC (0-10 cm) and ADD-S < 2 cm (percent), per object and mean

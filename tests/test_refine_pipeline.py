@@ -280,7 +280,9 @@ def test_multi_start_icp_recovers_rotations_icp_cannot(root, ckpt):
 
     R_icp, t_icp, _ = icp(R0.double(), t0.double(), mp, batch["points"].double(), iterations=20)
     R, t, info = pe.refine_pose(batch, R0, t0)
-    assert info["icp"]["hypotheses"] == 72 and info["icp"]["chosen"].shape == (B,)
+    cfg = pe.multi_start_cfg            # the cube group, its 30-degree turns, random starts
+    assert info["icp"]["hypotheses"] == 24 * (1 + 3 * (cfg.axial_steps // 4 - 1)) + \
+        cfg.n_random == 216 and info["icp"]["chosen"].shape == (B,)
     plain, multi = adds(R_icp, t_icp), adds(R, t)
     assert float((plain > 0.01).double().mean()) >= 0.5, plain
     assert bool((multi < 0.008).all()) and multi.mean() < 0.5 * plain.mean(), (plain, multi)
