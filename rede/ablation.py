@@ -62,6 +62,7 @@ def ablation(ckpt: str | Path, data_root: str | Path, split: str | None = None,
              masks: tuple[str, ...] = MASKS, *, data_format: str = "bop", targets=None,
              frames=None, models=None, temperature: float | None = None,
              refine_iterations: int | None = None, icp_iterations: int | None = None,
+             multi_start_options: dict | None = None,
              max_samples: int | None = None, batch_size: int = 16, num_workers: int = 0,
              device: str = "cpu", seed: int = 0, json_path: str | Path | None = None,
              plots_dir: str | Path | None = None, progress: bool = False) -> dict:
@@ -94,6 +95,7 @@ def ablation(ckpt: str | Path, data_root: str | Path, split: str | None = None,
                            doe_keypoints=v.doe_keypoints, temperature=temperature,
                            refine=refine, refine_iterations=refine_iterations, icp=v.icp,
                            icp_iterations=icp_iterations, multi_start=v.multi_start,
+                           multi_start_options=multi_start_options,
                            max_samples=max_samples,
                            batch_size=batch_size, num_workers=num_workers, device=device,
                            seed=seed, progress=progress)
@@ -189,6 +191,8 @@ def write_plot(report: dict, path: Path) -> Path:
 # --------------------------------------------------------------------------- CLI
 def run(args, device: str) -> int:
     """``rede eval --ablation`` (arguments of :func:`rede.evaluate.add_arguments`)."""
+    from rede.evaluate import multi_start_options
+
     clash = [flag for flag, on in (("--estimator", args.estimator != "doe"),
                                    ("--no-doe-keypoints", not args.doe_keypoints),
                                    ("--refine/--no-refine", args.refine is not None),
@@ -202,6 +206,7 @@ def run(args, device: str) -> int:
                       models=args.models, temperature=args.temperature,
                       refine_iterations=args.refine_iterations,
                       icp_iterations=args.icp_iterations, max_samples=args.max_samples,
+                      multi_start_options=multi_start_options(args),
                       batch_size=args.batch_size, num_workers=args.workers, device=device,
                       seed=args.seed, json_path=args.json_path, plots_dir=args.plots_dir,
                       progress=not args.quiet)

@@ -198,7 +198,8 @@ class PoseEstimator:
 
     def __init__(self, model: REDENet, objects: ObjectTable, data_cfg: DataConfig | None = None,
                  settings: EstimatorSettings | None = None, device: str | torch.device = "cpu",
-                 min_valid_points: int | None = None, refiner: torch.nn.Module | None = None):
+                 min_valid_points: int | None = None, refiner: torch.nn.Module | None = None,
+                 multi_start_options: dict | None = None):
         if model.cfg.n_objects != len(objects):
             raise CheckpointError(f"network has {model.cfg.n_objects} object heads but the "
                                   f"object table holds {len(objects)} objects")
@@ -220,9 +221,11 @@ class PoseEstimator:
         self.settings = settings
         from rede.multistart import MultiStartConfig
 
-        #: Hypotheses and verification weights of ``settings.multi_start``; its
+        #: Hypotheses and verification weights of ``settings.multi_start`` (the defaults,
+        #: overlaid with ``multi_start_options``, MultiStartConfig fields); its
         #: ``verify_points`` is copied into ``data_cfg`` here, so set that one at construction.
-        self.multi_start_cfg = MultiStartConfig()
+        self.multi_start_cfg = from_dict(MultiStartConfig, dict(multi_start_options or {}),
+                                         "multi-start options")
         self._surfaces, self._dense = None, None
         cfg = data_cfg or DataConfig()
         if min_valid_points is not None:
@@ -245,13 +248,16 @@ class PoseEstimator:
                         method: str = "doe", min_valid_points: int | None = None,
                         refine: bool | None = None, refine_iterations: int | None = None,
                         icp: bool = False, icp_iterations: int | None = None,
+                        multi_start_options: dict | None = None,
                         **settings) -> "PoseEstimator":
         """Load ``path`` (:func:`rede.checkpoint.load_checkpoint`); ``settings`` are
         :class:`EstimatorSettings` fields (temperature, doe_keypoints, n_residual_points...).
 
         ``refine``: apply the checkpoint's refiner (None: when it has one; True without one
         is a :class:`ConfigError`); ``refine_iterations`` (None: the refiner's configured
-        number); ``icp`` / ``icp_iterations`` (None: the default 20): finish with ICP."""
+        number); ``icp`` / ``icp_iterations`` (None: the default 20): finish with ICP;
+        ``multi_start_options``: :class:`rede.multistart.MultiStartConfig` fields for
+        ``multi_start=True`` (e.g. ``{"axial_steps": 0, "top": 8}``: faster, less thorough)."""
         state = load_checkpoint(path)
         refiner = refiner_from_state(state, path)
         try:
@@ -269,7 +275,8 @@ class PoseEstimator:
         est_settings = EstimatorSettings(method=method, refine=refine,
                                          refine_iterations=refine_iterations, icp=icp,
                                          **settings)
-        return cls(model, objects, data_cfg, est_settings, device, min_valid_points, refiner)
+        return cls(model, objects, data_cfg, est_settings, device, min_valid_points, refiner,
+                   multi_start_options)
 
     @property
     def obj_ids(self) -> list[int]:

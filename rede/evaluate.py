@@ -287,6 +287,7 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
              doe_keypoints: bool = True, temperature: float | None = None,
              refine: bool | None = None, refine_iterations: int | None = None,
              icp: bool = False, icp_iterations: int | None = None, multi_start: bool = False,
+             multi_start_options: dict | None = None,
              max_samples: int | None = None, batch_size: int = 16, num_workers: int = 0,
              device: str = "cpu", seed: int = 0, json_path: str | Path | None = None,
              plots_dir: str | Path | None = None, progress: bool = False) -> dict:
@@ -297,7 +298,8 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
     ``refine_iterations``, ``icp``, ``icp_iterations``: as
     :meth:`rede.api.PoseEstimator.from_checkpoint` (default: refine when the checkpoint has
     a refiner, no ICP); ``multi_start``: finish with multi-start ICP and pose verification
-    instead (:mod:`rede.multistart`).
+    instead (:mod:`rede.multistart`), with ``multi_start_options`` (MultiStartConfig fields)
+    over its defaults.
 
     Returns the report: {"settings", "objects" [row], "mean" row, "all" row, "failed",
     "occlusion" {criterion: curve}, "samples" {key: list}, "table" (text)}; writes it as JSON
@@ -317,7 +319,8 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
         settings["temperature"] = float(temperature)
     pe = PoseEstimator.from_checkpoint(ckpt, device=device, method=estimator, refine=refine,
                                        refine_iterations=refine_iterations, icp=icp,
-                                       icp_iterations=icp_iterations, **settings)
+                                       icp_iterations=icp_iterations,
+                                       multi_start_options=multi_start_options, **settings)
     source, metric_objects, data_settings = eval_source(pe, data_root, split, data_format,
                                                         targets, frames, models)
     split = data_settings["split"]
@@ -349,6 +352,8 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
                      "estimator": estimator, "mask": mask,
                      "has_refiner": pe.refiner is not None,
                      **dataclasses.asdict(pe.settings),
+                     **({"multi_start_config": dataclasses.asdict(pe.multi_start_cfg)}
+                        if pe.settings.multi_start else {}),
                      "max_samples": max_samples, "n_samples": int(len(indices)),
                      "n_instances": int(len(dataset)),
                      "min_visib_fract": cfg.min_visib_fract,
@@ -438,6 +443,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--multi-start", action="store_true",
                    help="finish with ICP from many start rotations and keep the pose that best "
                         "explains the crop's depth and colour (instead of --icp)")
+    p.add_argument("--multi-start-config", type=Path, default=None, metavar="YAML",
+                   help="MultiStartConfig fields for --multi-start (section 'multi_start' if "
+                        "present); 'axial_steps: 0', 'top: 8', 'coarse_points: 128' give the "
+                        "earlier, twice as fast search")
     p.add_argument("--ablation", action="store_true",
                    help="print the ablation table (SVD / DOE keypoints / DOE pose / + refiner "
                         "/ + ICP) for ground-truth and noisy masks, instead of one evaluation")
@@ -452,6 +461,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of point sampling / mask noise")
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def multi_start_options(args) -> dict | None:
+    """The ``--multi-start-config`` YAML as MultiStartConfig fields (checked), or None."""
+    path = getattr(args, "multi_start_config", None)
+    if path is None:
+        return None
+    from rede.multistart import MultiStartConfig
+    from sim.config import from_dict, load_yaml
+
+    if not (args.multi_start or args.ablation):
+        raise UserError("--multi-start-config needs --multi-start (or --ablation)")
+    data = load_yaml(path, "multi_start" if "multi_start" in load_yaml(path) else None)
+    from_dict(MultiStartConfig, data, str(path))          # unknown or bad fields: clear error
+    return data
 
 
 def run(args) -> int:
@@ -476,6 +500,7 @@ def run(args) -> int:
                       temperature=args.temperature, refine=args.refine,
                       refine_iterations=args.refine_iterations, icp=args.icp,
                       icp_iterations=args.icp_iterations, multi_start=args.multi_start,
+                      multi_start_options=multi_start_options(args),
                       max_samples=args.max_samples, batch_size=args.batch_size,
                       num_workers=args.workers, device=device, seed=args.seed,
                       json_path=args.json_path, plots_dir=args.plots_dir,

@@ -68,6 +68,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--multi-start", action="store_true",
                         help="rede source: finish each pose with ICP from many start rotations, "
                              "keeping the one that best explains depth and colour (rede.multistart)")
+    parser.add_argument("--multi-start-config", type=Path, default=None, metavar="YAML",
+                        help="rede source: MultiStartConfig fields for --multi-start (section "
+                             "'multi_start' if present)")
     parser.add_argument("--quiet", action="store_true", help="no per-pick lines")
 
 
@@ -238,6 +241,18 @@ def write_video(frames: list[np.ndarray], path: Path, fps: float = 10.0) -> Path
 
 # ----------------------------------------------------------------------- CLI
 
+def _multi_start_options(args) -> dict | None:
+    """``--multi-start-config`` as a mapping (section 'multi_start' if present); the estimator
+    checks its fields."""
+    from sim.config import ConfigError, load_yaml
+    if args.multi_start_config is None:
+        return None
+    if not args.multi_start:
+        raise ConfigError("--multi-start-config needs --multi-start")
+    data = load_yaml(args.multi_start_config)
+    return load_yaml(args.multi_start_config, "multi_start") if "multi_start" in data else data
+
+
 def _env_config(args):
     from sim.config import load_yaml
     from sim.env import PickClutterConfig
@@ -271,11 +286,12 @@ def run(args: argparse.Namespace) -> int:
     if args.ckpt is not None and not args.ckpt.is_file():
         raise ConfigError(f"checkpoint not found: {args.ckpt}")
     cfg = _env_config(args)
+    ms_options = _multi_start_options(args)
     env = PickClutterEnv(cfg, render_mode="rgb_array" if args.video else None)
     try:
         source = make_pose_source(args.pose_source, env.objects, args.ckpt, args.noise_translation,
                                   args.noise_rotation, args.seed, args.model_frame, args.device,
-                                  args.icp, args.multi_start)
+                                  args.icp, args.multi_start, ms_options)
         log = None if args.quiet else print
         episodes, picks, frames = [], [], []
         for k in range(args.episodes):
@@ -296,7 +312,8 @@ def run(args: argparse.Namespace) -> int:
     rep = summarize(episodes, picks, args.pose_source, args.robot)
     rep["settings"] = {"objects": args.objects, "seed": args.seed, "episodes": args.episodes,
                        "ckpt": None if args.ckpt is None else str(args.ckpt),
-                       "icp": bool(args.icp), "multi_start": bool(args.multi_start)}
+                       "icp": bool(args.icp), "multi_start": bool(args.multi_start),
+                       "multi_start_options": ms_options}
     print(format_report(rep))
     if args.json is not None:
         write_json(rep, args.json)

@@ -120,10 +120,12 @@ class RedePoseSource:
     name, kind = "rede", "pose"
 
     def __init__(self, ckpt, objects=None, model_frame: str = "mesh", device: str = "cpu",
-                 icp: bool = False, multi_start: bool = False):
+                 icp: bool = False, multi_start: bool = False,
+                 multi_start_options: dict | None = None):
         from rede.api import PoseEstimator           # lazily: the env never needs rede
         self.estimator = PoseEstimator.from_checkpoint(ckpt, device=device, icp=icp,
-                                                       multi_start=multi_start)
+                                                       multi_start=multi_start,
+                                                       multi_start_options=multi_start_options)
         if model_frame not in ("mesh", "ycbv"):
             raise PoseSourceError(f"model_frame must be 'mesh' or 'ycbv', got {model_frame!r}")
         self.T_model_mesh: dict[int, np.ndarray] = {}
@@ -262,10 +264,12 @@ def check_checkpoint_objects(estimator, objects, tolerance: float = 0.15) -> Non
 def make_pose_source(name: str, objects=None, ckpt=None, translation: float = 0.01,
                      rotation_deg: float = 5.0, seed: int = 0, model_frame: str = "mesh",
                      device: str = "cpu", icp: bool = False,
-                     multi_start: bool = False) -> PoseSource:
+                     multi_start: bool = False,
+                     multi_start_options: dict | None = None) -> PoseSource:
     """A pose source by name (one of :data:`SOURCES`); ``objects`` the env's ObjectSpecs;
     ``icp``: the rede source finishes each pose with ICP on the observed depth;
-    ``multi_start``: with multi-start ICP and pose verification (:mod:`rede.multistart`)."""
+    ``multi_start``: with multi-start ICP and pose verification (:mod:`rede.multistart`),
+    ``multi_start_options`` its MultiStartConfig fields over the defaults."""
     if name == "oracle":
         return OraclePoseSource()
     if name == "noisy":
@@ -277,7 +281,8 @@ def make_pose_source(name: str, objects=None, ckpt=None, translation: float = 0.
     if name == "rede":
         if ckpt is None:
             raise PoseSourceError("the rede pose source needs a checkpoint (--ckpt)")
-        source = RedePoseSource(ckpt, objects, model_frame, device, icp, multi_start)
+        source = RedePoseSource(ckpt, objects, model_frame, device, icp, multi_start,
+                                multi_start_options)
         check_checkpoint_objects(source.estimator, objects)
         return source
     if name == "centroid":

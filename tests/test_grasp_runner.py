@@ -67,6 +67,11 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert "needs --ckpt" in capsys.readouterr().err
     assert main(["grasp", "--pose-source", "rede", "--ckpt", str(tmp_path / "no.pt")]) == 2
     assert "not found" in capsys.readouterr().err
+    (tmp_path / "m.pt").write_bytes(b"x")
+    (tmp_path / "ms.yaml").write_text("top: 4\n")
+    assert main(["grasp", "--pose-source", "rede", "--ckpt", str(tmp_path / "m.pt"),
+                 "--multi-start-config", str(tmp_path / "ms.yaml")]) == 2
+    assert "needs --multi-start" in capsys.readouterr().err
 
 
 def test_assets_grasps_builds_and_lists(ycb_dir, cache_dir, tmp_path, capsys):

@@ -293,3 +293,30 @@ def test_multi_start_icp_recovers_rotations_icp_cannot(root, ckpt):
     rgb, depth, K, masks, _ = load_frame(root, 1, 1)
     out = pe.estimate(rgb, depth, K, masks)
     assert set(out) == set(masks) and all(np.isfinite(R).all() for R, _, _ in out.values())
+
+
+def test_multi_start_options_reach_the_search_and_bad_ones_are_refused(root, ckpt, tmp_path):
+    import argparse
+
+    from rede.evaluate import multi_start_options
+
+    pe = PoseEstimator.from_checkpoint(ckpt, multi_start=True,
+                                       multi_start_options={"axial_steps": 0, "n_random": 4})
+    batch = _dataset_batch(pe, root)
+    batch = {k: v[:2] for k, v in batch.items()}
+    _, _, info = pe.refine_pose(batch, batch["R"], batch["t"])
+    assert info["icp"]["hypotheses"] == 24 + 4
+    with pytest.raises(ConfigError, match="multi-start options.*axial_step"):
+        PoseEstimator.from_checkpoint(ckpt, multi_start=True,
+                                      multi_start_options={"axial_step": 8})
+    # the CLI's YAML: a 'multi_start' section or a bare mapping, fields checked, needs the flag
+    cfg = tmp_path / "ms.yaml"
+    cfg.write_text("multi_start:\n  top: 4\n  axial_steps: 0\n")
+    args = argparse.Namespace(multi_start_config=cfg, multi_start=True, ablation=False)
+    assert multi_start_options(args) == {"top": 4, "axial_steps": 0}
+    cfg.write_text("top: 0\n")
+    with pytest.raises(ConfigError, match="top"):
+        multi_start_options(args)
+    with pytest.raises(UserError, match="needs --multi-start"):
+        multi_start_options(argparse.Namespace(multi_start_config=cfg, multi_start=False,
+                                               ablation=False))
