@@ -6,17 +6,22 @@
 On ``--samples`` evenly spread instances of a BOP split (batches of ``--batch-size``), times
 :meth:`rede.api.PoseEstimator.infer` with the default stages (network + DOE + refiner), with
 ICP, and with multi-start ICP, and prints milliseconds per object and the multi-start
-stage's own share.  Multi-start ICP is an optional, model-based stage: it has no latency
+stage's own share, and the same for the search before 2026-12-13 (no axial starts, 8 refined
+hypotheses, 128 coarse points: ``EARLIER``) on the same batches.  Multi-start ICP is an optional, model-based stage: it has no latency
 target (the network + DOE + refiner target of issue 4 is ``bench/bench_inference.py``'s).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+
+#: The multi-start search before the 30-degree axial starts (MultiStartConfig fields).
+EARLIER = {"axial_steps": 0, "top": 8, "coarse_points": 128}
 
 
 def main(argv=None) -> int:
@@ -57,11 +62,16 @@ def main(argv=None) -> int:
     with_icp = per_object(icp=True)
     pe.settings.multi_start = True
     multi = per_object()
+    default_cfg = pe.multi_start_cfg
+    pe.multi_start_cfg = dataclasses.replace(default_cfg, **EARLIER)
+    earlier = per_object()
+    pe.multi_start_cfg = default_cfg
     print(f"{n} objects of {a.data / a.split}, batch {a.batch_size}, {a.threads} thread(s)")
     print(f"network + DOE + refiner : {base:8.1f} ms/object")
     print(f"  + ICP                 : {with_icp:8.1f} ms/object")
     print(f"  + multi-start ICP     : {multi:8.1f} ms/object "
           f"(the stage: {multi - base:.1f} ms, {100 * (multi - base) / multi:.0f} %)")
+    print(f"  + earlier multi-start : {earlier:8.1f} ms/object ({EARLIER})")
     return 0
 
 
