@@ -50,7 +50,8 @@ def test_cli_writes_report_plot_and_video(ycb_dir, cache_dir, tmp_path, capsys):
         assert key in rep
     assert 0 <= rep["grasp_success_rate"] <= 1 and len(rep["episodes"]) == 1
     assert rep["settings"] == {"objects": str(ycb_dir), "seed": 0, "episodes": 1, "ckpt": None,
-                               "icp": False, "multi_start": False}
+                               "icp": False, "multi_start": False,
+                               "multi_start_options": None}
     assert rep["episodes"][0]["objects"] == 2 and rep["picks"]
     assert all(p["adds"] is None for p in rep["picks"])         # model-free: no pose
     assert (tmp_path / "report_adds.png").stat().st_size > 1000
