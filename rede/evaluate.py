@@ -473,7 +473,7 @@ def multi_start_options(args) -> dict | None:
 
     if not (args.multi_start or args.ablation):
         raise UserError("--multi-start-config needs --multi-start (or --ablation)")
-    data = load_yaml(path, "multi_start" if "multi_start" in load_yaml(path) else None)
+    data = load_yaml(path, "multi_start", section_optional=True)
     from_dict(MultiStartConfig, data, str(path))          # unknown or bad fields: clear error
     return data
 

@@ -76,8 +76,10 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls, skip: tuple[str, 
             raise TypeError(f"unsupported config field type {tp!r} for {cls.__name__}.{f.name}")
 
 
-def load_yaml(path: str | Path, section: str | None = None) -> dict:
-    """Read a YAML mapping (or one top-level ``section`` of it); clear error naming the file."""
+def load_yaml(path: str | Path, section: str | None = None,
+              section_optional: bool = False) -> dict:
+    """Read a YAML mapping (or one top-level ``section`` of it; with ``section_optional``, the
+    whole mapping when it has no such key); clear error naming the file."""
     path = Path(path)
     try:
         data = yaml.safe_load(path.read_text()) or {}
@@ -90,7 +92,7 @@ def load_yaml(path: str | Path, section: str | None = None) -> dict:
         raise ConfigError(f"config file {path} is not valid YAML{where}: {problem}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path} must hold a mapping, got {type(data).__name__}")
-    if section is not None:
+    if section is not None and not (section_optional and section not in data):
         data = data.get(section, {}) or {}
         if not isinstance(data, dict):
             raise ConfigError(f"section '{section}' of {path} must be a mapping")

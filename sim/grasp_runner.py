@@ -249,8 +249,7 @@ def _multi_start_options(args) -> dict | None:
         return None
     if not args.multi_start:
         raise ConfigError("--multi-start-config needs --multi-start")
-    data = load_yaml(args.multi_start_config)
-    return load_yaml(args.multi_start_config, "multi_start") if "multi_start" in data else data
+    return load_yaml(args.multi_start_config, "multi_start", section_optional=True)
 
 
 def _env_config(args):

@@ -121,7 +121,8 @@ class PickConfig:
             raise ConfigError(f"max_approach_angle_deg must be in (0, 180], got "
                               f"{self.max_approach_angle_deg!r}")
         for name in ("pregrasp_distance", "lift_height", "close_force", "cloud_voxel", "floor_band",
-                     "approach_tolerance", "settle_seconds"):
+                     "approach_tolerance", "settle_seconds", "refine_pair_distance",
+                     "refine_surface_points"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)!r}")
         for name in ("hold_seconds", "collision_margin", "floor_clearance", "mask_dilation_px",
@@ -134,9 +135,6 @@ class PickConfig:
                               f"{self.approach_variants!r}")
         if not 0 < self.variant_score <= 1:
             raise ConfigError(f"variant_score must be in (0, 1], got {self.variant_score!r}")
-        for name in ("refine_pair_distance", "refine_surface_points"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if int(self.max_reach_checks) != self.max_reach_checks or self.max_reach_checks < 1:
             raise ConfigError(f"max_reach_checks must be an integer >= 1, got "
                               f"{self.max_reach_checks!r}")
