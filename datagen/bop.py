@@ -27,20 +27,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from datagen.png import write_png
 from sim.atomic import atomic_write_bytes  # noqa: F401  (re-exported: bop.atomic_write_bytes)
 from sim.errors import UserError
 
 DEPTH_SCALE = 0.1  # BOP depth_scale: PNG value * 0.1 = mm (0.1 mm steps, up to 6.5 m)
-
-# PNG encoder settings, picked by timing cv2.imencode on generated frames (lossless either way):
-# a 0/255 mask has long runs and nothing for a row filter to predict, so no filter + run-length
-# zlib is 4x faster than OpenCV's default (0.6 vs 2.5 ms) and smaller; a depth map is smooth along
-# rows, so the SUB filter + run-length zlib halves the time (8 vs 19 ms) at a slightly smaller size.
-_PNG_MASK = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE,
-             cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
-_PNG_DEPTH = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,
-              cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
-
 
 class BOPFormatError(UserError):
     """A BOP file is missing or malformed; the message names it."""
@@ -90,6 +81,12 @@ def mask_bbox(mask: np.ndarray) -> list[int]:
     """(H, W) bool -> BOP bbox [x, y, w, h], or [-1, -1, -1, -1] when empty."""
     x, y, w, h = cv2.boundingRect(np.ascontiguousarray(mask, bool).view(np.uint8))
     return [-1, -1, -1, -1] if w == 0 else [int(x), int(y), int(w), int(h)]
+
+
+def _box_slices(bbox: list[int]) -> tuple[slice, slice]:
+    """Row and column slices of a BOP bbox [x, y, w, h] (empty for [-1, -1, -1, -1])."""
+    x, y, w, h = bbox
+    return (slice(0, 0), slice(0, 0)) if w < 0 else (slice(y, y + h), slice(x, x + w))
 
 
 def pose_to_bop(T_cam_model: np.ndarray) -> dict:
@@ -366,6 +363,14 @@ def load_rgb(path: Path) -> np.ndarray:
     return cv2.cvtColor(im, cv2.COLOR_BGR2RGB)
 
 
+def depth_to_png(depth: np.ndarray, depth_scale: float = DEPTH_SCALE) -> np.ndarray:
+    """(H, W) depth in metres -> (H, W) uint16 BOP depth PNG values (mm / ``depth_scale``,
+    rounded; NaN, inf and negative depths become 0, beyond 65535 clips)."""
+    d = np.asarray(depth, np.float32) * np.float32(1000.0 / depth_scale)
+    d[~np.isfinite(d)] = 0.0
+    return np.clip(np.rint(d, out=d), 0, 65535, out=d).astype(np.uint16)
+
+
 def load_depth(path: Path, depth_scale: float) -> np.ndarray:
     """(H, W) float32 depth in metres, 0 where missing."""
     im = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
@@ -416,15 +421,13 @@ class SceneWriter:
         if not (len(T_cam_models) == len(amodal) == len(visib) == n):
             raise ValueError("obj_ids, T_cam_models, amodal and visib must have the same length")
         stem = f"{im_id:06d}"
-        bgr = np.ascontiguousarray(rgb[:, :, ::-1])
         if self.rgb_format == "jpg":
-            cv2.imwrite(str(self.tmp / "rgb" / f"{stem}.jpg"), bgr,
+            cv2.imwrite(str(self.tmp / "rgb" / f"{stem}.jpg"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
                         [cv2.IMWRITE_JPEG_QUALITY, self.jpg_quality])
         else:
-            cv2.imwrite(str(self.tmp / "rgb" / f"{stem}.png"), bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-        d = np.nan_to_num(np.asarray(depth, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
-        d_png = np.clip(np.round(d * 1000.0 / self.depth_scale), 0, 65535).astype(np.uint16)
-        cv2.imwrite(str(self.tmp / "depth" / f"{stem}.png"), d_png, _PNG_DEPTH)
+            write_png(self.tmp / "rgb" / f"{stem}.png", np.asarray(rgb, np.uint8))
+        d_png = depth_to_png(depth, self.depth_scale)
+        write_png(self.tmp / "depth" / f"{stem}.png", d_png, "sub")
         valid = d_png > 0
         cam = {"cam_K": np.asarray(K, float).reshape(-1).tolist(), "depth_scale": self.depth_scale}
         if T_cam_world is not None:
@@ -435,14 +438,16 @@ class SceneWriter:
         gts, infos = [], []
         for gt_id in range(n):
             m_all, m_vis = np.asarray(amodal[gt_id], bool), np.asarray(visib[gt_id], bool)
-            cv2.imwrite(str(self.tmp / "mask" / f"{stem}_{gt_id:06d}.png"), m_all.view(np.uint8) * 255,
-                        _PNG_MASK)
-            cv2.imwrite(str(self.tmp / "mask_visib" / f"{stem}_{gt_id:06d}.png"), m_vis.view(np.uint8) * 255,
-                        _PNG_MASK)
-            px_all, px_vis = int(np.count_nonzero(m_all)), int(np.count_nonzero(m_vis))
+            write_png(self.tmp / "mask" / f"{stem}_{gt_id:06d}.png", m_all.view(np.uint8) * 255, "none")
+            write_png(self.tmp / "mask_visib" / f"{stem}_{gt_id:06d}.png", m_vis.view(np.uint8) * 255,
+                      "none")
+            box_all, box_vis = mask_bbox(m_all), mask_bbox(m_vis)
+            crop_all, crop_vis = _box_slices(box_all), _box_slices(box_vis)  # counts inside the boxes
+            px_all, px_vis = int(np.count_nonzero(m_all[crop_all])), int(np.count_nonzero(m_vis[crop_vis]))
             gts.append({**pose_to_bop(T_cam_models[gt_id]), "obj_id": int(obj_ids[gt_id])})
-            infos.append({"bbox_obj": mask_bbox(m_all), "bbox_visib": mask_bbox(m_vis),
-                          "px_count_all": px_all, "px_count_valid": int(np.count_nonzero(m_all & valid)),
+            infos.append({"bbox_obj": box_all, "bbox_visib": box_vis,
+                          "px_count_all": px_all,
+                          "px_count_valid": int(np.count_nonzero(m_all[crop_all] & valid[crop_all])),
                           "px_count_visib": px_vis,
                           "visib_fract": float(px_vis / px_all) if px_all > 0 else 0.0})
         self.scene_gt[im_id] = gts

@@ -131,8 +131,7 @@ def run_datagen(cfg: DatagenConfig, progress: bool = True) -> dict:
     summary = {"out": str(cfg.out), "split": cfg.split, "scenes_made": len(results),
                "scenes_skipped": cfg.scenes - len(todo), "frames": frames, "seconds": wall,
                "frames_per_s": frames / wall if wall > 0 else 0.0,
-               "physics_s": sum(r["physics_s"] for r in results),
-               "render_s": sum(r["render_s"] for r in results)}
+               **{k: sum(r[k] for r in results) for k in ("physics_s", "render_s", "noise_s", "write_s")}}
     return summary
 
 

@@ -113,3 +113,35 @@ def test_ascii_ply_and_errors(tmp_path):
 
 def test_mask_bbox_empty():
     assert bop.mask_bbox(np.zeros((4, 4), bool)) == [-1, -1, -1, -1]
+
+
+def test_depth_to_png_rounds_clips_and_zeroes_invalid():
+    d = np.array([[0.0, 0.00004, 0.00005, 1.23456], [np.nan, np.inf, -np.inf, -0.5], [6.5535, 7.0, 1e-9, 0.1]],
+                 np.float32)
+    out = bop.depth_to_png(d, depth_scale=0.1)            # 0.1 mm steps
+    assert out.dtype == np.uint16
+    assert out.tolist() == [[0, 0, 0, 12346], [0, 0, 0, 0], [65535, 65535, 0, 1000]]
+
+
+def test_gt_info_counts_match_full_frame_counts(tmp_path):
+    """Counts are taken inside each mask's box; they must equal counts over the whole frame,
+    also when the visible mask is not inside the amodal one and for empty masks."""
+    rng = np.random.default_rng(3)
+    H, W, n = 40, 50, 4
+    amodal = rng.random((n, H, W)) < 0.05
+    visib = rng.random((n, H, W)) < 0.03
+    amodal[2] = False                                    # empty amodal, non-empty visible
+    visib[3] = False
+    depth = rng.uniform(0.5, 1.0, (H, W)).astype(np.float32)
+    depth[rng.random((H, W)) < 0.3] = 0.0
+    rgb = np.zeros((H, W, 3), np.uint8)
+    with bop.SceneWriter(tmp_path, "train", 0) as w:
+        w.add_frame(0, rgb, depth, np.eye(3), None, list(range(1, n + 1)), np.tile(np.eye(4), (n, 1, 1)),
+                    amodal, visib)
+    infos = bop.load_json(tmp_path / "train" / "000000" / "scene_gt_info.json")[0]
+    valid = bop.depth_to_png(depth) > 0
+    for i, info in enumerate(infos):
+        assert info["px_count_all"] == int(amodal[i].sum())
+        assert info["px_count_visib"] == int(visib[i].sum())
+        assert info["px_count_valid"] == int((amodal[i] & valid).sum())
+        assert info["bbox_obj"] == bop.mask_bbox(amodal[i]) and info["bbox_visib"] == bop.mask_bbox(visib[i])
