@@ -1,12 +1,18 @@
 """Data generation speed: ``rede datagen`` end to end against a render-only loop over the same
 scenes, in one run.
 
-    python bench/bench_datagen.py --objects ../shared/ycb --scenes 16 --views 8 --workers 2
+    python bench/bench_datagen.py --objects ../shared/ycb --scenes 24 --views 8 --workers 2
 
 End to end = physics settling + camera sampling + rendering (RGB-D, instance ids, amodal masks)
-+ depth noise + writing PNG/JPG/JSON, measured as wall-clock frames/s of the whole command.
-Render-only = the renderer's work alone (set_scene + render per view) on the same scenes with
-the same number of processes, measured inside the workers (so it excludes start-up and physics).
++ depth noise + writing PNG/JPG/JSON, measured as wall-clock frames/s of the whole command
+from the moment its worker pool starts (the one-off export of the models before it is not
+counted). Render-only = the renderer's work alone (set_scene + render per view) on the same
+scenes with the same number of processes, measured inside the workers (so it excludes start-up
+and physics).
+
+The speed of a shared host drifts by 20-30 % over a minute, which is as long as one phase
+takes, so the phases run as render-only, end to end, render-only again, and the ratio is taken
+against the mean of the two render-only rates; both are printed.
 Targets (issue 2): >= 5 frames/s end to end with 2 workers on a 2-core CPU, and end to end
 >= 60 % of render-only.
 """
@@ -23,13 +29,18 @@ from pathlib import Path
 import numpy as np
 
 
-def _render_only(args):
+def _plan(args):
     objects, cfg, scene_ids = args
+    from datagen.generate import plan_scene
+    return [plan_scene(objects, cfg, i) for i in scene_ids]
+
+
+def _render_only(args):
+    cfg, scene_ids, plans = args
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     os.environ.setdefault("LP_NUM_THREADS", "1")  # as rede datagen's parallel workers
-    from datagen.generate import _renderer, plan_scene, scene_seeds
+    from datagen.generate import _renderer, scene_seeds
 
-    plans = [plan_scene(objects, cfg, i) for i in scene_ids]  # physics: not timed
     renderer = _renderer(cfg.intrinsics(), cfg.render)
     renderer.set_scene(plans[0][0], np.random.default_rng(0))
     renderer.render(plans[0][1][0])  # warm-up (shader compilation, mesh upload)
@@ -43,10 +54,17 @@ def _render_only(args):
     return frames, time.perf_counter() - t0
 
 
+def render_only_fps(cfg, chunks, plans) -> float:
+    """Frames/s of the render-only loop, ``len(chunks)`` processes, each over its scenes."""
+    with ProcessPoolExecutor(len(chunks), mp_context=get_context("spawn")) as pool:
+        res = list(pool.map(_render_only, [(cfg, c, p) for c, p in zip(chunks, plans)]))
+    return sum(r[0] for r in res) / max(r[1] for r in res)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--objects", default=os.environ.get("REDE_YCB_DIR", "../shared/ycb"))
-    p.add_argument("--scenes", type=int, default=16)
+    p.add_argument("--scenes", type=int, default=24)
     p.add_argument("--views", type=int, default=8)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--objects-per-scene", type=int, nargs=2, default=(6, 10))
@@ -64,20 +82,23 @@ def main(argv=None) -> int:
                             workers=a.workers, seed=123, overwrite=True,
                             scene=dataclasses.replace(DatagenConfig().scene,
                                                       objects_per_scene=tuple(a.objects_per_scene)))
-        s = run_datagen(cfg, progress=True)
-        e2e = s["frames_per_s"]
         objects = resolve_objects(cfg)
         ids = list(range(a.scenes))
-        chunks = [ids[w::a.workers] for w in range(a.workers)]
-        with ProcessPoolExecutor(a.workers, mp_context=get_context("spawn")) as pool:
-            res = list(pool.map(_render_only, [(objects, cfg, c) for c in chunks if c]))
-        frames = sum(r[0] for r in res)
-        render_fps = frames / max(r[1] for r in res)
+        chunks = [ids[w::a.workers] for w in range(a.workers) if ids[w::a.workers]]
+        with ProcessPoolExecutor(len(chunks), mp_context=get_context("spawn")) as pool:
+            plans = list(pool.map(_plan, [(objects, cfg, c) for c in chunks]))  # physics, untimed
+        render_a = render_only_fps(cfg, chunks, plans)
+        s = run_datagen(cfg, progress=True)
+        e2e = s["frames_per_s"]
+        render_b = render_only_fps(cfg, chunks, plans)
+        render_fps = (render_a + render_b) / 2
     print(f"scenes {a.scenes} x {a.views} views, {a.objects_per_scene[0]}-{a.objects_per_scene[1]} "
           f"objects, 640x480, {a.workers} workers")
     print(f"end to end (rede datagen): {e2e:6.2f} frames/s  ({s['frames']} frames in {s['seconds']:.1f} s; "
-          f"physics {s['physics_s']:.1f} s, render {s['render_s']:.1f} s summed over workers)")
-    print(f"render only              : {render_fps:6.2f} frames/s")
+          f"summed over workers: physics {s['physics_s']:.1f} s, render {s['render_s']:.1f} s, "
+          f"noise {s['noise_s']:.1f} s, writing {s['write_s']:.1f} s)")
+    print(f"render only              : {render_fps:6.2f} frames/s  (mean of {render_a:.2f} before and "
+          f"{render_b:.2f} after)")
     print(f"ratio end-to-end / render-only: {e2e / render_fps:.2f}")
     print(f"targets: >= 5 frames/s end to end [{'met' if e2e >= 5 else 'NOT met'}], "
           f"ratio >= 0.60 [{'met' if e2e / render_fps >= 0.6 else 'NOT met'}]")
