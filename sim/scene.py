@@ -1,8 +1,8 @@
 """Settled clutter scenes: drop objects onto a tray or table, let physics settle them.
 
 :func:`build_scene` works on a live :class:`~sim.bullet.Bullet` (the grasp environment keeps
-the bodies), :func:`generate_scene` is the one-shot version the data generator calls per scene
-(fresh DIRECT client, built, closed). Both are deterministic: the same objects, config and
+the bodies; the data generator keeps one client per worker), :func:`generate_scene` is the
+one-shot version (fresh DIRECT client, built, closed). Both are deterministic: the same objects, config and
 random state give bit-identical poses, whatever ran before in the process.
 
 One attempt: reset the world, load the support, draw the number of objects, which objects and
