@@ -10,9 +10,11 @@ counted). Render-only = the renderer's work alone (set_scene + render per view) 
 scenes with the same number of processes, measured inside the workers (so it excludes start-up
 and physics).
 
-The speed of a shared host drifts by 20-30 % over a minute, which is as long as one phase
-takes, so the phases run as render-only, end to end, render-only again, and the ratio is taken
-against the mean of the two render-only rates; both are printed.
+The speed of a shared host drifts by 20-30 % within a minute, which is as long as one phase
+takes, so the phases alternate: render-only, end to end, render-only, end to end, ... and each
+end-to-end run is compared with the mean of the render-only runs just before and after it.
+``--rounds`` end-to-end runs are made (each into a split of its own); the medians over the
+rounds are the result, and every round is printed.
 Targets (issue 2): >= 5 frames/s end to end with 2 workers on a 2-core CPU, and end to end
 >= 60 % of render-only.
 """
@@ -68,6 +70,8 @@ def main(argv=None) -> int:
     p.add_argument("--views", type=int, default=8)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--objects-per-scene", type=int, nargs=2, default=(6, 10))
+    p.add_argument("--rounds", type=int, default=3, help="end-to-end runs, each between two "
+                   "render-only runs (the medians are reported)")
     p.add_argument("--out", type=Path, help="keep the data set here (default: a temp folder)")
     a = p.parse_args(argv)
 
@@ -87,21 +91,30 @@ def main(argv=None) -> int:
         chunks = [ids[w::a.workers] for w in range(a.workers) if ids[w::a.workers]]
         with ProcessPoolExecutor(len(chunks), mp_context=get_context("spawn")) as pool:
             plans = list(pool.map(_plan, [(objects, cfg, c) for c in chunks]))  # physics, untimed
-        render_a = render_only_fps(cfg, chunks, plans)
-        s = run_datagen(cfg, progress=True)
-        e2e = s["frames_per_s"]
-        render_b = render_only_fps(cfg, chunks, plans)
-        render_fps = (render_a + render_b) / 2
+        rows = []
+        render_before = render_only_fps(cfg, chunks, plans)
+        for k in range(a.rounds):
+            run_cfg = dataclasses.replace(cfg, split=f"bench{k}", overwrite=k == 0, resume=k > 0)
+            s = run_datagen(run_cfg, progress=True)   # k > 0: the models are already written
+            render_after = render_only_fps(cfg, chunks, plans)
+            rows.append((s, render_before, render_after))
+            render_before = render_after
     print(f"scenes {a.scenes} x {a.views} views, {a.objects_per_scene[0]}-{a.objects_per_scene[1]} "
-          f"objects, 640x480, {a.workers} workers")
-    print(f"end to end (rede datagen): {e2e:6.2f} frames/s  ({s['frames']} frames in {s['seconds']:.1f} s; "
-          f"summed over workers: physics {s['physics_s']:.1f} s, render {s['render_s']:.1f} s, "
-          f"noise {s['noise_s']:.1f} s, writing {s['write_s']:.1f} s)")
-    print(f"render only              : {render_fps:6.2f} frames/s  (mean of {render_a:.2f} before and "
-          f"{render_b:.2f} after)")
-    print(f"ratio end-to-end / render-only: {e2e / render_fps:.2f}")
+          f"objects, 640x480, {a.workers} workers, {a.rounds} rounds")
+    ratios, e2es = [], []
+    for k, (s, r0, r1) in enumerate(rows):
+        e2e, render_fps = s["frames_per_s"], (r0 + r1) / 2
+        ratios.append(e2e / render_fps)
+        e2es.append(e2e)
+        print(f"round {k}: end to end {e2e:5.2f} frames/s ({s['frames']} frames in {s['seconds']:.1f} s; "
+              f"summed over workers: physics {s['physics_s']:.1f} s, render {s['render_s']:.1f} s, "
+              f"noise {s['noise_s']:.1f} s, writing {s['write_s']:.1f} s); render only {render_fps:5.2f} "
+              f"(mean of {r0:.2f} before and {r1:.2f} after); ratio {ratios[-1]:.2f}")
+    e2e, ratio = float(np.median(e2es)), float(np.median(ratios))
+    print(f"end to end (rede datagen), median: {e2e:6.2f} frames/s")
+    print(f"ratio end-to-end / render-only, median: {ratio:.2f}")
     print(f"targets: >= 5 frames/s end to end [{'met' if e2e >= 5 else 'NOT met'}], "
-          f"ratio >= 0.60 [{'met' if e2e / render_fps >= 0.6 else 'NOT met'}]")
+          f"ratio >= 0.60 [{'met' if ratio >= 0.6 else 'NOT met'}]")
     return 0
 
 
