@@ -262,6 +262,7 @@ def load_camera(root: Path) -> dict:
 def model_info(vertices_mm: np.ndarray) -> dict:
     """(V, 3) mm -> BOP models_info entry without symmetries (diameter: max vertex distance)."""
     from scipy.spatial import ConvexHull
+    from scipy.spatial.distance import pdist
 
     v = np.asarray(vertices_mm, float)
     try:
@@ -270,7 +271,7 @@ def model_info(vertices_mm: np.ndarray) -> dict:
         hull = v
     if len(hull) > 4000:
         hull = hull[np.random.default_rng(0).choice(len(hull), 4000, replace=False)]
-    d = np.sqrt(((hull[:, None, :] - hull[None, :, :]) ** 2).sum(-1)).max() if len(hull) > 1 else 0.0
+    d = pdist(hull).max() if len(hull) > 1 else 0.0
     lo, hi = v.min(0), v.max(0)
     return {"diameter": float(d), "min_x": float(lo[0]), "min_y": float(lo[1]), "min_z": float(lo[2]),
             "size_x": float(hi[0] - lo[0]), "size_y": float(hi[1] - lo[1]), "size_z": float(hi[2] - lo[2])}

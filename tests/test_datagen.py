@@ -107,6 +107,21 @@ def test_silhouette_matches_mask_for_unoccluded_objects(ycb_set):
     assert checked >= 8
 
 
+def test_models_carry_the_source_textures(ycb_set, ycb_dir):
+    """The written PLY names its texture PNG, and the PNG holds the YCB texture's pixels."""
+    import imageio.v3 as iio
+    from PIL import Image
+
+    objs = json.loads((Path(ycb_dir) / "objects.json").read_text())
+    for name in ("003_cracker_box", "025_mug"):
+        obj_id = objs[name]["ycbv_obj_id"]
+        ply = bop.load_ply(bop.model_path(ycb_set, obj_id))
+        assert ply["texture_file"] == f"obj_{obj_id:06d}.png"
+        written = iio.imread(ycb_set / "models" / ply["texture_file"])
+        source = np.asarray(Image.open(Path(ycb_dir) / name / "google_16k" / "texture_map.jpg").convert("RGB"))
+        np.testing.assert_array_equal(written, source)
+
+
 def test_ycbv_frame_poses_refer_to_ycbv_models(tmp_path, ycb_dir, cache_dir):
     """--model-frame ycbv: the written model posed by the written pose is the same world surface."""
     args = ["--objects", ycb_dir, "--select", "003_cracker_box", "036_wood_block", "--scenes", "1",
