@@ -14,7 +14,8 @@ The speed of a shared host drifts by 20-30 % within a minute, which is as long a
 takes, so the phases alternate: render-only, end to end, render-only, end to end, ... and each
 end-to-end run is compared with the mean of the render-only runs just before and after it.
 ``--rounds`` end-to-end runs are made (each into a split of its own); the medians over the
-rounds are the result, and every round is printed.
+rounds are the result, and every round is printed, with the share of the workers' wall time
+spent in ``Renderer.render`` (a drift-free view of the same thing: it leaves out set_scene).
 Targets (issue 2): >= 5 frames/s end to end with 2 workers on a 2-core CPU, and end to end
 >= 60 % of render-only.
 """
@@ -109,7 +110,8 @@ def main(argv=None) -> int:
         print(f"round {k}: end to end {e2e:5.2f} frames/s ({s['frames']} frames in {s['seconds']:.1f} s; "
               f"summed over workers: physics {s['physics_s']:.1f} s, render {s['render_s']:.1f} s, "
               f"noise {s['noise_s']:.1f} s, writing {s['write_s']:.1f} s); render only {render_fps:5.2f} "
-              f"(mean of {r0:.2f} before and {r1:.2f} after); ratio {ratios[-1]:.2f}")
+              f"(mean of {r0:.2f} before and {r1:.2f} after); ratio {ratios[-1]:.2f}; render share of "
+              f"the workers' time {s['render_s'] / (a.workers * s['seconds']):.2f}")
     e2e, ratio = float(np.median(e2es)), float(np.median(ratios))
     print(f"end to end (rede datagen), median: {e2e:6.2f} frames/s")
     print(f"ratio end-to-end / render-only, median: {ratio:.2f}")
