@@ -22,7 +22,7 @@ from sim.config import ConfigError
 from sim.noise import DepthNoiseConfig, apply_depth_noise
 from sim.objects import ObjectSpec
 from sim.render import RenderConfig
-from sim.scene import SceneConfig, build_scene
+from sim.scene import SceneConfig, build_scene, draw_object_count
 
 #: Constraint-solver iterations when settling datagen scenes: 20 instead of the simulator's 50
 #: settles a pile in less than half the CPU time; the poses are whatever physics produced
@@ -85,6 +85,13 @@ class DatagenConfig:
 def scene_seeds(seed: int, scene_id: int) -> tuple[np.random.SeedSequence, ...]:
     """Independent streams for (physics, cameras, rendering, noise) of one scene."""
     return tuple(np.random.SeedSequence([seed, scene_id]).spawn(4))
+
+
+def scene_size(objects: list[ObjectSpec], cfg: "DatagenConfig", scene_id: int) -> int:
+    """The number of objects in the first drop of scene ``scene_id`` (the scene has it unless
+    that drop is redrawn): a cheap estimate of the scene's cost, without any physics."""
+    return draw_object_count(np.random.default_rng(scene_seeds(cfg.seed, scene_id)[0]), cfg.scene,
+                             len(objects))
 
 
 _RENDERERS: dict = {}  # per-process renderer cache: meshes are loaded once per worker

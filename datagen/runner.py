@@ -4,6 +4,9 @@ Backends run the same unit of work, :func:`datagen.generate.generate_scene_folde
 - ``local``: in this process for one worker, else a process pool started with ``spawn`` (so that
   pyrender / EGL are imported inside each worker, never inherited through ``fork``);
 - ``ray``: one Ray task per scene, on the cluster ``ray.init()`` finds (or a local one).
+
+With several workers the scenes are handed out largest first (by :func:`~datagen.generate.scene_size`),
+so that the workers finish at about the same time; the output does not depend on the order.
 """
 from __future__ import annotations
 
@@ -18,7 +21,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from datagen import bop
-from datagen.generate import DatagenConfig, generate_scene_folder
+from datagen.generate import DatagenConfig, generate_scene_folder, scene_size
 from datagen.models import write_models
 from sim.config import to_dict
 from sim.errors import UserError
@@ -100,6 +103,8 @@ def run_datagen(cfg: DatagenConfig, progress: bool = True) -> dict:
     check_egl()
     objects = resolve_objects(cfg)
     todo = prepare_output(cfg, objects)
+    if cfg.workers > 1:  # largest scenes first: the last ones to finish are then the shortest
+        todo = sorted(todo, key=lambda i: -scene_size(objects, cfg, i))
     t0 = time.perf_counter()
     bar = tqdm(total=len(todo) * cfg.views, unit="frame", disable=not progress,
                desc=f"datagen {cfg.split}", dynamic_ncols=True)

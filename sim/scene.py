@@ -176,6 +176,13 @@ def _distractor_radius(urdf: Path) -> float:
     return radius
 
 
+def draw_object_count(rng: np.random.Generator, cfg: SceneConfig, available: int) -> int:
+    """How many objects a drop uses, uniform in ``cfg.objects_per_scene`` clipped to the
+    ``available`` objects: the first draw of every attempt."""
+    lo, hi = cfg.objects_per_scene
+    return int(rng.integers(min(lo, available), min(hi, available) + 1))
+
+
 def _attempt(bullet: Bullet, objects: list[ObjectSpec], cfg: SceneConfig,
              rng: np.random.Generator) -> tuple[list[SceneItem], str | None]:
     """One drop; returns the items and None if stable, else the reason it is not."""
@@ -183,8 +190,7 @@ def _attempt(bullet: Bullet, objects: list[ObjectSpec], cfg: SceneConfig,
     bullet.reset()
     items = _support_items(bullet, support)
 
-    n_obj = int(rng.integers(min(cfg.objects_per_scene[0], len(objects)),
-                             min(cfg.objects_per_scene[1], len(objects)) + 1))
+    n_obj = draw_object_count(rng, cfg, len(objects))
     chosen = [objects[i] for i in rng.choice(len(objects), size=n_obj, replace=False)]
     n_dis = int(rng.integers(cfg.distractors[0], cfg.distractors[1] + 1))
     dis_urdfs = [_distractor_urdf(int(i)) for i in rng.choice(N_RANDOM_URDFS, size=n_dis, replace=False)]

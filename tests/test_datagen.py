@@ -259,3 +259,21 @@ def test_inspect_writes_a_sheet_per_scene(tmp_path, cache_dir):
     img = cv2.imread(str(sheets[0]))
     assert img.shape[0] >= 2 * 200 and img.shape[1] > 320 * 2  # 2 rows: rgb | depth | bars
     assert img.std() > 10  # not blank
+
+
+def test_scene_size_predicts_the_object_count(cache_dir):
+    """The scheduler's cost estimate is the object count of the scene's first drop."""
+    from datagen.generate import DatagenConfig, plan_scene, scene_size
+    from datagen.runner import resolve_objects
+
+    cfg = DatagenConfig(objects="procedural", views=1)
+    cfg.scene.objects_per_scene = (2, 5)
+    objects = resolve_objects(cfg)
+    sizes, checked = [], 0
+    for i in range(6):
+        state, _ = plan_scene(objects, cfg, i)
+        if state.attempts == 1:            # a redrawn scene draws its count again
+            assert len(state.objects) == scene_size(objects, cfg, i)
+            checked += 1
+        sizes.append(scene_size(objects, cfg, i))
+    assert checked >= 3 and len(set(sizes)) > 1 and all(2 <= n <= 5 for n in sizes)
