@@ -94,20 +94,27 @@ def scene_size(objects: list[ObjectSpec], cfg: "DatagenConfig", scene_id: int) -
                              len(objects))
 
 
-_RENDERERS: dict = {}  # per-process renderer cache: meshes are loaded once per worker
+_HELD: dict = {}  # kind -> (key, object): this process's renderer and physics client
+
+
+def _held(kind: str, key: str, make):
+    """This process's ``kind`` object for ``key``: made by ``make()`` on first use and kept for
+    the next scenes; when the key changes, the old one is closed and a new one made."""
+    held = _HELD.get(kind)
+    if held is None or held[0] != key:
+        if held is not None:
+            _HELD.pop(kind)[1].close()
+        held = _HELD[kind] = (key, make())
+    return held[1]
 
 
 def _renderer(intr: CameraIntrinsics, cfg: RenderConfig):
-    key = (repr(intr), repr(cfg))
-    if key not in _RENDERERS:
+    """This process's renderer: meshes are loaded once per worker."""
+    def make():
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
         from sim.render import Renderer  # imports pyrender: only inside the worker
-        _RENDERERS.clear()
-        _RENDERERS[key] = Renderer(intr, cfg)
-    return _RENDERERS[key]
-
-
-_BULLETS: dict = {}  # per-process physics client, reused from scene to scene (see _physics)
+        return Renderer(intr, cfg)
+    return _held("renderer", repr((intr, cfg)), make)
 
 
 def _physics(cfg: PhysicsConfig) -> Bullet:
@@ -115,13 +122,7 @@ def _physics(cfg: PhysicsConfig) -> Bullet:
     every drop, and a reset world settles bit-identically to a fresh one (tests/test_scene.py), so
     reusing it only saves the connection, the support's URDF parse and the hull files (~15 % of
     a scene's physics time)."""
-    key = repr(cfg)
-    if key not in _BULLETS:
-        for old in _BULLETS.values():
-            old.close()
-        _BULLETS.clear()
-        _BULLETS[key] = Bullet(cfg)
-    return _BULLETS[key]
+    return _held("physics", repr(cfg), lambda: Bullet(cfg))
 
 
 def plan_scene(objects: list[ObjectSpec], cfg: DatagenConfig, scene_id: int):
