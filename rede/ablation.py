@@ -16,8 +16,12 @@ inference path of the API, nothing re-implemented here):
   the hypothesis that best explains the crop's depth and colour (:mod:`rede.multistart`).
 
 Columns: ADD-S AUC, ADD(-S) AUC (0-10 cm) and ADD-S < 2 cm (percent), per object and mean
-over objects; one table for ground-truth masks and one for noisy masks (a degraded copy,
-deterministic for ``--seed``: every row sees the same masks).
+over objects, and for the mean rows the median and 90th percentile rotation error of the
+non-symmetric objects (degrees), the network's keypoint error (mm) and keypoint spread ratio
+(:func:`rede.metrics.rotation_summary`); one table for ground-truth masks and one for noisy
+masks (a degraded copy, deterministic for ``--seed``: every row sees the same masks).  Each
+table ends with the floor row, the true centroid with a uniformly random rotation scored on
+the same samples: a network that has not learned orientation lands near it.
 
     rede eval --ablation --data DIR --split test --ckpt RUN2/refined.pt --json ablation.json \
         --plots DIR --max-samples 500
@@ -54,6 +58,9 @@ VARIANTS = (
 #: (summary key, column title)
 METRICS = (("adds_auc", "ADD-S AUC"), ("add_s_auc", "ADD(-S) AUC"),
            ("adds_below_2cm", "ADD-S < 2 cm"))
+#: (rotation-row key, column title) of the mean table (:class:`rede.metrics.RotationRow`)
+ROTATION_COLUMNS = (("rot_median_deg", "rot med"), ("rot_p90_deg", "rot p90"),
+                    ("kp_err_mm", "kp err mm"), ("kp_spread_ratio", "kp spread"))
 MASKS = ("gt", "noisy")
 MASK_TITLES = {"gt": "ground-truth masks", "noisy": "noisy masks"}
 
@@ -70,8 +77,9 @@ def ablation(ckpt: str | Path, data_root: str | Path, split: str | None = None,
 
     Arguments as :func:`rede.evaluate.evaluate`.  Returns {"settings", "variants" [{key,
     label, ...}], "tables" {mask: {variant key: {"mean", "objects", "all", "failed",
-    "n_samples", "stages", "settings", "samples" {obj_id, adds, add_or_adds}} or None when
-    unavailable}}, "text"}; writes it as JSON to ``json_path`` (atomically; NaN as null) and
+    "n_samples", "stages", "settings", "rotation" (the rotation / keypoint row over all
+    samples), "samples" {obj_id, adds, add_or_adds}} or None when unavailable}}, "floors"
+    {mask: the floor's summary on the same samples}, "text"}; writes it as JSON to ``json_path`` (atomically; NaN as null) and
     ``ablation.png`` (bar plot of the mean rows) into ``plots_dir`` when given.
     """
     from rede.checkpoint import has_refiner, load_checkpoint
@@ -82,6 +90,7 @@ def ablation(ckpt: str | Path, data_root: str | Path, split: str | None = None,
         raise UserError(f"ablation masks must be among {MASKS}, got {list(masks)}")
     with_refiner = has_refiner(load_checkpoint(ckpt))
     tables: dict[str, dict] = {}
+    floors: dict[str, dict] = {}
     first = None
     for mask in masks:
         rows = {}
@@ -106,8 +115,9 @@ def ablation(ckpt: str | Path, data_root: str | Path, split: str | None = None,
                 "failed": rep["failed"], "n_samples": rep["settings"]["n_samples"],
                 "stages": [v.estimator] + (["refiner"] if refine else [])
                 + (["multi_start_icp"] if v.multi_start else ["icp"] if v.icp else []),
-                "settings": rep["settings"],
+                "settings": rep["settings"], "rotation": rep["rotation"]["all"],
                 "samples": {k: s[k] for k in ("obj_id", "adds", "add_or_adds")}}
+            floors.setdefault(mask, rep["floor"])
         tables[mask] = rows
     fs = first["settings"]
     settings = {"checkpoint": str(ckpt), "data": str(data_root), "format": fs["format"],
@@ -115,7 +125,7 @@ def ablation(ckpt: str | Path, data_root: str | Path, split: str | None = None,
                 "max_samples": max_samples, "n_samples": fs["n_samples"],
                 "n_instances": fs["n_instances"], "seed": seed}
     report = {"settings": settings, "variants": [asdict(v) for v in VARIANTS],
-              "metrics": [k for k, _ in METRICS], "tables": tables}
+              "metrics": [k for k, _ in METRICS], "tables": tables, "floors": floors}
     report["text"] = format_ablation(report)
     if json_path is not None:
         write_json(json_path, report)
@@ -141,7 +151,8 @@ def format_ablation(report: dict) -> str:
         out.append(f"Ablation, {MASK_TITLES[mask]}: {s['n_samples']} samples of {s['data']} "
                    f"({s['format']} {s['split']}), checkpoint {s['checkpoint']}")
         width = max(len(_label(v, s["has_refiner"])) for v in VARIANTS) + 2
-        head = f"{'mean over objects':<{width}}" + "".join(f"{t:>14}" for _, t in METRICS)
+        head = (f"{'mean over objects':<{width}}" + "".join(f"{t:>14}" for _, t in METRICS)
+                + "".join(f"{t:>11}" for _, t in ROTATION_COLUMNS))
         out += [head, "-" * len(head)]
         for v in VARIANTS:
             row = rows.get(v.key)
@@ -150,7 +161,15 @@ def format_ablation(report: dict) -> str:
                 out.append(label + "".join(f"{'-':>14}" for _ in METRICS)
                            + "   (checkpoint has no refiner)")
             else:
-                out.append(label + "".join(f"{row['mean'][k]:>14.2f}" for k, _ in METRICS))
+                rot = row.get("rotation") or {}
+                out.append(label + "".join(f"{row['mean'][k]:>14.2f}" for k, _ in METRICS)
+                           + "".join(f"{rot.get(k, float('nan')):>11.{d}f}"
+                                     for (k, _), d in zip(ROTATION_COLUMNS, (1, 1, 1, 2))))
+        floor = report.get("floors", {}).get(mask)
+        if floor is not None:
+            out.append(f"{'floor: true centroid + random rotation':<{width}}"
+                       + "".join(f"{floor['mean'][k]:>14.2f}" for k, _ in METRICS)
+                       + f"{floor['rot_median_deg']:>11.1f}{floor['rot_p90_deg']:>11.1f}")
         # per object: one cell of three numbers per variant
         present = [v for v in VARIANTS if rows.get(v.key) is not None]
         cell = 6 * len(METRICS) - 1          # "xx.x" numbers, 5 wide, one space apart

@@ -85,6 +85,9 @@ class EstimatorSettings:
     ransac_iterations: int = field(default=128, metadata={"help": "RANSAC hypotheses"})
     ransac_threshold: float = field(default=0.02, metadata={
         "help": "RANSAC keypoint inlier threshold, metres"})
+    residual_grad: bool = field(default=True, metadata={
+        "help": "training: the pose loss's gradient also flows through the DOE candidate "
+                "weights (rede.doe.estimate_pose)"})
     seed: int = field(default=0, metadata={
         "help": "seed of the point sampling and subsets (results are deterministic)"})
     refine: Optional[bool] = field(default=None, metadata={
@@ -140,7 +143,8 @@ def predict_pose(model: REDENet, rgb: Tensor, points: Tensor, choose: Tensor, ob
                         temperature=s.temperature, doe_keypoints=s.doe_keypoints,
                         method=s.method, n_residual_points=s.n_residual_points,
                         n_model_points=s.n_model_points, ransac_iterations=s.ransac_iterations,
-                        ransac_threshold=s.ransac_threshold, generator=generator)
+                        ransac_threshold=s.ransac_threshold, residual_grad=s.residual_grad,
+                        generator=generator)
     return out, est
 
 

@@ -20,8 +20,10 @@ Frames come from a *frame source* (:class:`BOPFrameSource` here; anything with `
 same :class:`PoseDataset`.  Randomness is drawn per item from
 ``SeedSequence([seed, epoch, index, ...])``: no RNG state is shared between data-loader
 workers, and a data set gives the same samples for the same ``(seed, epoch)``.  Call
-:meth:`PoseDataset.set_epoch` before each epoch (workers must not be persistent, or the
-new epoch does not reach them).
+:meth:`PoseDataset.set_epoch` before each epoch; the epoch lives in shared memory, so
+persistent data-loader workers (forked after the data set was made) see it.  Training can
+draw from a :class:`rede.crop_cache.CropCache` instead of decoding frames
+(:meth:`PoseDataset.use_crop_cache`, :func:`sample_cached_crop`).
 """
 from __future__ import annotations
 
@@ -227,6 +229,47 @@ def crop_and_sample(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: np.
     return out
 
 
+def sample_cached_crop(crop, cfg: DataConfig, rng: np.random.Generator,
+                       augment: AugmentConfig | None = None) -> dict | None:
+    """:func:`crop_and_sample` from a :class:`rede.crop_cache.CachedCrop` (training only).
+
+    The cached crop is the object's square box resampled to ``side x side``; occluders,
+    depth noise and colour jitter are applied to it as ``crop_and_sample`` applies them to
+    the frame's region, points are back-projected at the frame pixels the cache recorded,
+    and the colour crop is resized to ``cfg.crop_size`` when ``side`` differs.  Returns
+    {"rgb", "points", "choose", "box", "n_valid"} as :func:`crop_and_sample`, or None.
+    """
+    from rede.crop_cache import source_pixels
+
+    rgb_r, depth_r, mask_r = crop.rgb, crop.depth, crop.mask
+    if augment is not None:
+        rgb_r, depth_r, mask_r = augment_roi(rgb_r, depth_r, mask_r, rng, augment)
+    vs_all, us_all = np.nonzero(mask_r & valid_depth(depth_r))
+    n_valid = len(us_all)
+    if n_valid < max(MIN_POINTS, cfg.min_valid_points):
+        return None
+    sel = sample_indices(n_valid, cfg.num_points, rng)
+    us, vs = us_all[sel], vs_all[sel]
+    z = depth_r[vs, us]
+    if augment is not None and augment.depth_noise_std > 0:
+        z = add_depth_noise(z, rng, augment.depth_noise_std)
+        z = np.where(z > 0, z, depth_r[vs, us])
+    side, S = rgb_r.shape[0], int(cfg.crop_size)
+    pu, pv = source_pixels(crop.box, side)
+    points = backproject(pu[us], pv[vs], z, crop.K).astype(np.float32)
+    if side != S:
+        cu = np.minimum(((us + 0.5) * (S / side)).astype(np.int64), S - 1)
+        cv = np.minimum(((vs + 0.5) * (S / side)).astype(np.int64), S - 1)
+        interp = cv2.INTER_AREA if side > S else cv2.INTER_LINEAR
+        rgb_r = cv2.resize(np.ascontiguousarray(rgb_r), (S, S), interpolation=interp)
+    else:
+        cu, cv = us.astype(np.int64), vs.astype(np.int64)
+    if augment is not None:
+        rgb_r = augment_photometric(rgb_r, rng, augment)
+    return {"rgb": normalize_rgb(rgb_r), "points": points, "choose": cv * S + cu,
+            "box": np.asarray(crop.box, np.int64), "n_valid": n_valid}
+
+
 def keypoint_targets(points: np.ndarray, R: np.ndarray, t: np.ndarray,
                      keypoints: np.ndarray) -> np.ndarray:
     """Per-point offsets to the posed keypoints: points (N, 3), R (3, 3), t (3,), keypoints
@@ -302,12 +345,17 @@ class BOPFrameSource:
     def obj_id(self, i: int) -> int:
         return int(self.refs[i, 3])
 
-    def load(self, i: int) -> AnnotatedFrame:
+    def load(self, i: int, images: tuple[np.ndarray, np.ndarray] | None = None
+             ) -> AnnotatedFrame:
+        """Sample ``i``; ``images``: its frame's (rgb, depth), already decoded (only the
+        mask is read then)."""
         scene_id, im_id, gt_id, obj_id = (int(v) for v in self.refs[i])
         sdir = bop.scene_dir(self.root, self.split, scene_id)
+        if images is None:
+            images = (bop.load_rgb(bop.image_path(sdir, "rgb", im_id)),
+                      bop.load_depth(bop.image_path(sdir, "depth", im_id), self.depth_scale[i]))
         return AnnotatedFrame(
-            rgb=bop.load_rgb(bop.image_path(sdir, "rgb", im_id)),
-            depth=bop.load_depth(bop.image_path(sdir, "depth", im_id), self.depth_scale[i]),
+            rgb=images[0], depth=images[1],
             mask=bop.load_mask(bop.image_path(sdir, "mask_visib", im_id, gt_id)),
             K=self.K[i], T_cam_model=self.T_cam_model[i], obj_id=obj_id,
             frame=(scene_id, im_id, gt_id))
@@ -333,13 +381,32 @@ class PoseDataset(Dataset):
                  train: bool = False, seed: int = 0, name: str = "data set"):
         self.source, self.objects = source, objects
         self.cfg = cfg or DataConfig()
-        self.train, self.seed, self.epoch, self.name = bool(train), int(seed), 0, name
+        self.train, self.seed, self.name = bool(train), int(seed), name
+        # in shared memory, so that persistent data-loader workers see set_epoch
+        self._epoch = torch.zeros(1, dtype=torch.int64).share_memory_()
+        self.crops = None
         missing = sorted({source.obj_id(i) for i in range(len(source))} - set(objects))
         if missing:
             raise DataError(f"{name}: objects {missing} have no model")
 
+    @property
+    def epoch(self) -> int:
+        return int(self._epoch[0])
+
     def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
+        self._epoch[0] = int(epoch)
+
+    def use_crop_cache(self, crops) -> None:
+        """Draw samples from ``crops`` (a :class:`rede.crop_cache.CropCache` of this data
+        set's source, same order) instead of decoding frames: training with ground-truth
+        masks only (:func:`sample_cached_crop`)."""
+        if crops is not None and len(crops) != len(self):
+            raise DataError(f"{self.name}: the crop cache holds {len(crops)} samples, the "
+                            f"data set {len(self)}")
+        if crops is not None and self.cfg.mask_source != "gt":
+            raise ConfigError("the crop cache holds ground-truth masks: it cannot train with "
+                              f"mask_source {self.cfg.mask_source!r}")
+        self.crops = crops
 
     def __len__(self) -> int:
         return len(self.source)
@@ -353,9 +420,14 @@ class PoseDataset(Dataset):
             raise IndexError(index)
         j = index
         for hop in range(MAX_HOPS):
-            frame = self.source.load(j)
+            if self.crops is not None:
+                crop = self.crops[j]
+                make = lambda rng: self.make_cached_item(crop, rng)   # noqa: E731
+            else:
+                frame = self.source.load(j)
+                make = lambda rng: self.make_item(frame, rng)         # noqa: E731
             for attempt in range(ATTEMPTS_PER_ITEM):
-                item = self.make_item(frame, self._rng(index, hop, attempt))
+                item = make(self._rng(index, hop, attempt))
                 if item is not None:
                     return item
             j = int(self._rng(index, hop, ATTEMPTS_PER_ITEM).integers(len(self)))
@@ -371,8 +443,21 @@ class PoseDataset(Dataset):
         s = crop_and_sample(frame.rgb, frame.depth, mask, frame.K, cfg, rng, aug)
         if s is None:
             return None
-        obj = self.objects[frame.obj_id]
-        R, t = frame.T_cam_model[:3, :3], frame.T_cam_model[:3, 3]
+        return self._item(s, frame.obj_id, frame.T_cam_model, frame.K, frame.frame)
+
+    def make_cached_item(self, crop, rng: np.random.Generator) -> dict | None:
+        """The tensor sample of a :class:`rede.crop_cache.CachedCrop`, or None (no
+        ``depth_roi`` / ``depth_box``: those serve multi-start verification, not training)."""
+        aug = self.cfg.augmentation if (self.train and self.cfg.augment) else None
+        s = sample_cached_crop(crop, self.cfg, rng, aug)
+        if s is None:
+            return None
+        return self._item(s, crop.obj_id, crop.T_cam_model, crop.K, crop.frame)
+
+    def _item(self, s: dict, obj_id: int, T_cam_model: np.ndarray, K: np.ndarray,
+              frame: tuple) -> dict:
+        obj = self.objects[obj_id]
+        R, t = T_cam_model[:3, :3], T_cam_model[:3, 3]
         return {
             "rgb": torch.from_numpy(s["rgb"]),
             "points": torch.from_numpy(s["points"]),
@@ -382,17 +467,16 @@ class PoseDataset(Dataset):
             "model_points": torch.tensor(obj.model_points),
             "keypoints": torch.tensor(obj.keypoints),
             "kp_targets": torch.from_numpy(keypoint_targets(s["points"], R, t, obj.keypoints)),
-            "obj_id": torch.tensor(frame.obj_id, dtype=torch.int64),
-            "obj_index": torch.tensor(self.objects.index_of(frame.obj_id), dtype=torch.int64),
+            "obj_id": torch.tensor(obj_id, dtype=torch.int64),
+            "obj_index": torch.tensor(self.objects.index_of(obj_id), dtype=torch.int64),
             "symmetric": torch.tensor(obj.symmetric),
             "diameter": torch.tensor(obj.diameter, dtype=torch.float32),
-            "frame": torch.tensor(frame.frame, dtype=torch.int64),
-            "K": torch.tensor(frame.K, dtype=torch.float32),
+            "frame": torch.tensor(frame, dtype=torch.int64),
+            "K": torch.tensor(K, dtype=torch.float32),
             "box": torch.from_numpy(s["box"]),
-            "depth_roi": torch.from_numpy(s["depth_roi"]),
-            "depth_box": torch.from_numpy(s["depth_box"]),
             "n_valid": torch.tensor(s["n_valid"], dtype=torch.int64),
-            **{k: torch.from_numpy(s[k]) for k in ("verify_points", "verify_colours") if k in s},
+            **{k: torch.from_numpy(s[k]) for k in ("depth_roi", "depth_box", "verify_points",
+                                                  "verify_colours") if k in s},
         }
 
 

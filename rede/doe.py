@@ -322,7 +322,7 @@ def estimate_pose(points: Tensor, offsets: Tensor, conf: Tensor, model_kps: Tens
                   doe_keypoints: bool = True, doe_pose: bool = True, method: str = "doe",
                   n_residual_points: int | None = None, n_model_points: int | None = None,
                   ransac_iterations: int = 128, ransac_threshold: float = 0.02,
-                  residual_backend: str = "auto",
+                  residual_backend: str = "auto", residual_grad: bool = True,
                   generator: torch.Generator | None = None) -> PoseEstimate:
     """REDE pose from per-point keypoint votes.
 
@@ -339,6 +339,11 @@ def estimate_pose(points: Tensor, offsets: Tensor, conf: Tensor, model_kps: Tens
       step costs B * C(K,3) * N nearest-neighbour queries among M points, so this is the
       speed knob; ``residual_backend`` picks how they are found (see
       :func:`candidate_residuals`).
+    - ``residual_grad``: False computes the residuals without gradient (the weights are
+      then constants of the backward pass, as in the published REDE code): the pose's
+      gradient reaches the keypoints through the candidate poses only.  Residuals on a few
+      hundred random points are noisy (resampling moves them by about a millimetre, about
+      the gap between the best candidates), so their gradient is mostly noise.
     """
     if method not in METHODS:
         raise PoseEstimationError(f"unknown pose method {method!r}; choose one of {METHODS}")
@@ -359,7 +364,12 @@ def estimate_pose(points: Tensor, offsets: Tensor, conf: Tensor, model_kps: Tens
     Rc, tc = solver_bank(model_kps, kps)
     scene = random_subset(points, n_residual_points, generator)
     model = random_subset(model_points.to(kps.dtype), n_model_points, generator)
-    res = candidate_residuals(Rc, tc, model, scene, backend=residual_backend)
+    if residual_grad:
+        res = candidate_residuals(Rc, tc, model, scene, backend=residual_backend)
+    else:
+        with torch.no_grad():
+            res = candidate_residuals(Rc.detach(), tc.detach(), model.detach(), scene.detach(),
+                                      backend=residual_backend)
     w = pose_weights(res, temperature)
     R, t = _aggregate(Rc, tc, res, w)
     return PoseEstimate(R, t, kps, Rc, tc, res, w)

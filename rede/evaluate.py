@@ -54,7 +54,13 @@ from sim.errors import UserError
 
 #: Per-sample arrays of a run, in this order in the JSON report.
 SAMPLE_KEYS = ("index", "scene_id", "im_id", "gt_id", "obj_id", "valid", "add", "adds",
-               "add_or_adds", "rot_err_deg", "trans_err_m", "score", "diameter", "symmetric")
+               "add_or_adds", "rot_err_deg", "trans_err_m", "score", "kp_err_m",
+               "kp_spread_ratio", "floor_add", "floor_adds", "floor_add_or_adds",
+               "floor_rot_err_deg", "diameter", "symmetric")
+#: The per-sample errors :func:`sample_errors` computes (NaN for a failed sample).
+ERROR_KEYS = ("add", "adds", "add_or_adds", "rot_err_deg", "trans_err_m", "score", "kp_err_m",
+              "kp_spread_ratio", "floor_add", "floor_adds", "floor_add_or_adds",
+              "floor_rot_err_deg")
 
 
 # --------------------------------------------------------------------------- samples
@@ -94,11 +100,16 @@ def collate_eval(samples: list[dict]) -> dict:
             "batch": default_collate(items) if items else None}
 
 
-def sample_errors(estimator, batch: dict, est, objects=None) -> dict[str, np.ndarray]:
+def sample_errors(estimator, batch: dict, est, objects=None, floor_seed: int = 0
+                  ) -> dict[str, np.ndarray]:
     """Per-sample errors of a batch: {"add", "adds", "add_or_adds" metres, "rot_err_deg",
-    "trans_err_m", "score"} (B,) float64 arrays.  Model points and symmetry from
-    ``objects`` (an :class:`rede.keypoints.ObjectTable` of the data's models), default the
-    estimator's table."""
+    "trans_err_m", "score", "kp_err_m" (mean distance of the solver's keypoints from the
+    true ones), "kp_spread_ratio" (:func:`rede.metrics.keypoint_spread_ratio`), and the same
+    distances of the floor pose, true centroid + uniformly random rotation
+    (:func:`rede.metrics.centroid_random_rotation`, drawn with ``floor_seed``): "floor_add",
+    "floor_adds", "floor_add_or_adds", "floor_rot_err_deg"} (B,) float64 arrays.  Model
+    points and symmetry from ``objects`` (an :class:`rede.keypoints.ObjectTable` of the
+    data's models), default the estimator's table."""
     import torch
 
     from rede import metrics
@@ -118,10 +129,18 @@ def sample_errors(estimator, batch: dict, est, objects=None) -> dict[str, np.nda
     with torch.no_grad():
         a = metrics.add(R, t, R_gt, t_gt, pts)
         s = metrics.adds(R, t, R_gt, t_gt, pts)
+        gt_kps = metrics.posed_keypoints(R_gt, t_gt, estimator.keypoints(batch["obj_id"]))
+        kps = est.keypoints.to(dev).double()
+        Rf, tf = metrics.centroid_random_rotation(R_gt, t_gt, pts, floor_seed)
+        fa, fs = metrics.add(Rf, tf, R_gt, t_gt, pts), metrics.adds(Rf, tf, R_gt, t_gt, pts)
         out = {"add": a, "adds": s, "add_or_adds": torch.where(sym, s, a),
                "rot_err_deg": metrics.rotation_error_deg(R, R_gt),
                "trans_err_m": metrics.translation_error(t, t_gt),
-               "score": estimator.score(batch, est)}
+               "score": estimator.score(batch, est),
+               "kp_err_m": metrics.keypoint_error(kps, gt_kps),
+               "kp_spread_ratio": metrics.keypoint_spread_ratio(kps, gt_kps),
+               "floor_add": fa, "floor_adds": fs, "floor_add_or_adds": torch.where(sym, fs, fa),
+               "floor_rot_err_deg": metrics.rotation_error_deg(Rf, R_gt)}
     return {k: v.detach().cpu().double().numpy() for k, v in out.items()}
 
 
@@ -145,8 +164,7 @@ def run_estimator(estimator, dataset, indices=None, batch_size: int = 16, num_wo
     loader = DataLoader(items, batch_size=batch_size, shuffle=False, num_workers=num_workers,
                         collate_fn=collate_eval, worker_init_fn=worker_init_fn)
     n = len(items)
-    out = {k: np.full(n, np.nan) for k in ("add", "adds", "add_or_adds", "rot_err_deg",
-                                           "trans_err_m", "score")}
+    out = {k: np.full(n, np.nan) for k in ERROR_KEYS}
     meta = {k: np.zeros(n, np.int64) for k in ("index", "scene_id", "im_id", "gt_id", "obj_id")}
     valid = np.zeros(n, bool)
     pos = 0
@@ -163,7 +181,8 @@ def run_estimator(estimator, dataset, indices=None, batch_size: int = 16, num_wo
             valid[sl] = ok
             if chunk["batch"] is not None:
                 est = estimator.estimate_batch(chunk["batch"], generator)
-                errs = sample_errors(estimator, chunk["batch"], est, objects)
+                errs = sample_errors(estimator, chunk["batch"], est, objects,
+                                     floor_seed=estimator.settings.seed * 1_000_003 + pos)
                 rows = np.flatnonzero(ok) + pos
                 for k, v in errs.items():
                     out[k][rows] = v
@@ -178,21 +197,50 @@ def run_estimator(estimator, dataset, indices=None, batch_size: int = 16, num_wo
             "symmetric": np.array([objs[int(i)].symmetric for i in meta["obj_id"]], bool)}
 
 
-def summarize(samples: dict[str, np.ndarray]) -> dict:
-    """Per-object table of per-sample arrays -> {"objects": [row], "mean": row, "all": row};
-    a row is {obj_id, count, adds_auc, add_s_auc, adds_below_2cm, add_s_below_01d} (percent)."""
-    from dataclasses import asdict
-
+def _table(samples: dict[str, np.ndarray], prefix: str = ""):
     from rede.metrics import per_object_table
 
     records = [{"obj_id": int(o), "adds": s, "add": a, "add_or_adds": x, "diameter": d,
                 "symmetric": bool(sym)}
-               for o, s, a, x, d, sym in zip(samples["obj_id"], samples["adds"], samples["add"],
-                                             samples["add_or_adds"], samples["diameter"],
-                                             samples["symmetric"])]
-    table = per_object_table(records)
-    return {"objects": [asdict(r) for r in table.rows], "mean": asdict(table.mean),
-            "all": asdict(table.pooled), "table": table}
+               for o, s, a, x, d, sym in zip(samples["obj_id"], samples[prefix + "adds"],
+                                             samples[prefix + "add"],
+                                             samples[prefix + "add_or_adds"],
+                                             samples["diameter"], samples["symmetric"])]
+    return per_object_table(records)
+
+
+def summarize(samples: dict[str, np.ndarray]) -> dict:
+    """Per-object tables of per-sample arrays -> {"objects": [row], "mean": row, "all": row,
+    "rotation": {"objects": [rot row], "all": rot row}, "floor": {"objects", "mean", "all"},
+    "table", "rotation_table", "floor_table"}.
+
+    A row is {obj_id, count, adds_auc, add_s_auc, adds_below_2cm, add_s_below_01d}
+    (percent); a rotation row {obj_id, count, rot_median_deg, rot_p90_deg, kp_err_mm,
+    kp_spread_ratio} (:func:`rede.metrics.rotation_summary`: rotation percentiles of the
+    non-symmetric objects); "floor" scores the true centroid with a uniformly random rotation
+    on the same samples (present when the samples carry the ``floor_*`` arrays)."""
+    from dataclasses import asdict
+
+    from rede.metrics import rotation_summary
+
+    table = _table(samples)
+    out = {"objects": [asdict(r) for r in table.rows], "mean": asdict(table.mean),
+           "all": asdict(table.pooled), "table": table}
+    rows, overall = rotation_summary(samples["obj_id"], samples["rot_err_deg"],
+                                     samples["symmetric"], samples.get("kp_err_m"),
+                                     samples.get("kp_spread_ratio"))
+    out["rotation"] = {"objects": [asdict(r) for r in rows], "all": asdict(overall)}
+    out["rotation_table"] = (rows, overall)
+    if "floor_adds" in samples:
+        floor = _table(samples, "floor_")
+        _, floor_rot = rotation_summary(samples["obj_id"], samples["floor_rot_err_deg"],
+                                        samples["symmetric"])
+        out["floor"] = {"objects": [asdict(r) for r in floor.rows], "mean": asdict(floor.mean),
+                        "all": asdict(floor.pooled),
+                        "rot_median_deg": floor_rot.rot_median_deg,
+                        "rot_p90_deg": floor_rot.rot_p90_deg}
+        out["floor_table"] = floor
+    return out
 
 
 def evenly_spaced(n: int, k: int | None) -> np.ndarray:
@@ -309,7 +357,7 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
 
     from rede.api import PoseEstimator
     from rede.data import PoseDataset
-    from rede.metrics import format_table
+    from rede.metrics import format_rotation_table, format_table
     from rede import plots
 
     data_root = Path(data_root)
@@ -339,6 +387,8 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
         samples["visib_fract"] = np.full(len(samples["obj_id"]), np.nan)
     summary = summarize(samples)
     table = summary.pop("table")
+    rot_rows, rot_all = summary.pop("rotation_table")
+    floor_table = summary.pop("floor_table")
     occlusion = 1.0 - np.nan_to_num(samples["visib_fract"], nan=1.0)
     correct = {
         "ADD(-S) < 0.1 d": np.nan_to_num(samples["add_or_adds"], nan=np.inf)
@@ -364,12 +414,24 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
         "occlusion": occ_curves,
         "samples": {k: samples[k].tolist() for k in (*SAMPLE_KEYS, "visib_fract")},
         "table": format_table(table),
+        "rotation_text": format_rotation_table(rot_rows, rot_all),
+        "floor_text": floor_line(floor_table, summary["floor"]),
     }
     if json_path is not None:
         write_json(json_path, report)
     if plots_dir is not None:
         report["plots"] = [str(p) for p in write_plots(samples, occ_curves, plots_dir)]
     return report
+
+
+def floor_line(table, floor: dict) -> str:
+    """One line: the floor (true centroid + uniformly random rotation) on the same samples,
+    mean over objects, for comparison with the estimator's row."""
+    m = table.mean
+    return (f"floor (true centroid + random rotation), mean over objects: ADD-S AUC "
+            f"{m.adds_auc:.2f}, ADD(-S) AUC {m.add_s_auc:.2f}, ADD-S<2cm {m.adds_below_2cm:.2f}, "
+            f"ADD(-S)<0.1d {m.add_s_below_01d:.2f}, rotation median "
+            f"{floor['rot_median_deg']:.1f} deg (non-symmetric objects)")
 
 
 def write_plots(samples: dict, occ_curves: dict, out_dir: str | Path) -> list[Path]:
@@ -512,6 +574,8 @@ def run(args) -> int:
           f"({report['failed']} failed) of {s['data']} ({s['format']} {s['split']}"
           + (f", targets {s['targets']}" if s.get("targets") else "") + ")")
     print(report["table"])
+    print(report["floor_text"])
+    print(report["rotation_text"])
     for p in [args.json_path, *report.get("plots", [])]:
         if p is not None:
             print(f"wrote {p}")

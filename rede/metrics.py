@@ -10,6 +10,12 @@ Two kinds of function:
 - summaries - :func:`auc`, :func:`accuracy_below`, :func:`accuracy_below_diameter`,
   :func:`per_object_table`, :func:`format_table`: numpy, any array-like in, floats out, in
   percent.
+- learning diagnostics - :func:`keypoint_error`, :func:`keypoint_spread_ratio` (how far and
+  how collapsed the network's keypoints are), :func:`centroid_random_rotation` (the floor
+  pose: true centroid, uniformly random rotation) and :func:`rotation_summary` (median and
+  90th percentile rotation error of the objects that are not symmetric).  A network that
+  finds the centroid but not the orientation scores close to the floor, and the rotation
+  median of a uniformly random rotation is 132 degrees; these make that visible.
 """
 from __future__ import annotations
 
@@ -219,3 +225,110 @@ def format_table(table: ObjectTable, names: Mapping[int, str] | None = None) -> 
     out.append(line("mean over objects", table.mean))
     out.append(line("all samples", table.pooled))
     return "\n".join(out)
+
+
+# --------------------------------------------------------------------------------------------
+# learning diagnostics
+# --------------------------------------------------------------------------------------------
+
+def posed_keypoints(R_gt, t_gt, keypoints):
+    """Model keypoints placed by the true pose: R_gt (B, 3, 3), t_gt (B, 3), keypoints
+    (B, K, 3) model frame -> (B, K, 3) camera frame (torch or numpy, like ``R_gt``)."""
+    (R_gt, t_gt, kps), as_numpy = _to_torch(R_gt, t_gt, keypoints)
+    return _out(transform_points(R_gt, t_gt, kps), as_numpy, True)
+
+
+def keypoint_error(pred_kps, gt_kps):
+    """Mean distance between predicted and true keypoints: (B, K, 3) each -> (B,) metres."""
+    (p, g), as_numpy = _to_torch(pred_kps, gt_kps)
+    return _out((p - g).norm(dim=-1).mean(-1), as_numpy, True)
+
+
+def keypoint_spread_ratio(pred_kps, gt_kps):
+    """RMS distance of the predicted keypoints from their mean over that of the true ones:
+    (B, K, 3) each -> (B,).  1 for keypoints of the right size; votes that average over
+    several orientation hypotheses collapse towards the centre and give a ratio well below 1.
+    """
+    (p, g), as_numpy = _to_torch(pred_kps, gt_kps)
+
+    def rms(x):
+        return (x - x.mean(-2, keepdim=True)).square().sum(-1).mean(-1).sqrt()
+
+    return _out(rms(p) / rms(g).clamp_min(1e-12), as_numpy, True)
+
+
+def centroid_random_rotation(R_gt, t_gt, points, seed: int = 0):
+    """The floor pose: the model's centroid at its true place, a uniformly random rotation.
+
+    R_gt (B, 3, 3), t_gt (B, 3), points (B, M, 3) or (M, 3) model points -> (R (B, 3, 3),
+    t (B, 3)), the kind of ``R_gt``; rotations drawn by :func:`roma.random_rotmat` from a
+    generator seeded with ``seed`` (the same poses for the same inputs).  Scored like an
+    estimate, it is what a network that locates objects but guesses their orientation gets.
+    """
+    R_gt, t_gt, _, _, pts, as_numpy, batched = _batch_pose(R_gt, t_gt, R_gt, t_gt, points)
+    gen = torch.Generator().manual_seed(int(seed))
+    R = roma.random_rotmat(R_gt.shape[0], dtype=torch.float64, generator=gen)
+    R = R.to(dtype=R_gt.dtype, device=R_gt.device)
+    m0 = pts.mean(-2)                                                   # (B, 3)
+    c_gt = (R_gt @ m0.unsqueeze(-1)).squeeze(-1) + t_gt
+    t = c_gt - (R @ m0.unsqueeze(-1)).squeeze(-1)
+    return _out(R, as_numpy, batched), _out(t, as_numpy, batched)
+
+
+@dataclass
+class RotationRow:
+    """Rotation error of the samples of objects that are not symmetric (degrees), and the
+    keypoint diagnostics of all samples; obj_id None for the summary row."""
+
+    obj_id: int | None
+    count: int                  # samples of this row with a finite rotation error
+    rot_median_deg: float       # NaN for a symmetric object (its geodesic error means little)
+    rot_p90_deg: float
+    kp_err_mm: float            # mean keypoint error; NaN where none was given
+    kp_spread_ratio: float      # median spread ratio
+
+
+def rotation_summary(obj_id, rot_err_deg, symmetric, kp_err=None, kp_spread=None
+                     ) -> tuple[list[RotationRow], RotationRow]:
+    """Per-object and overall rotation / keypoint diagnostics of per-sample arrays.
+
+    obj_id (S,), rot_err_deg (S,) degrees, symmetric (S,) bool, kp_err (S,) metres and
+    kp_spread (S,) or None -> (rows per object id, the row over all samples).  Rotation
+    percentiles only use samples of non-symmetric objects (finite errors); the overall row
+    pools them (a median over samples, not a mean of medians).
+    """
+    obj = np.asarray(obj_id).astype(np.int64).ravel()
+    rot = np.asarray(rot_err_deg, np.float64).ravel()
+    sym = np.asarray(symmetric, bool).ravel()
+    nan = np.full(obj.shape, np.nan)
+    kpe = nan if kp_err is None else np.asarray(kp_err, np.float64).ravel()
+    kps = nan if kp_spread is None else np.asarray(kp_spread, np.float64).ravel()
+
+    def row(o, sel):
+        r = rot[sel & ~sym & np.isfinite(rot)]
+        e, s = kpe[sel & np.isfinite(kpe)], kps[sel & np.isfinite(kps)]
+        return RotationRow(o, int(r.size),
+                           float(np.median(r)) if r.size else float("nan"),
+                           float(np.percentile(r, 90)) if r.size else float("nan"),
+                           float(e.mean() * 1000.0) if e.size else float("nan"),
+                           float(np.median(s)) if s.size else float("nan"))
+
+    rows = [row(int(o), obj == o) for o in np.unique(obj)]
+    return rows, row(None, np.ones(obj.shape, bool))
+
+
+def format_rotation_table(rows: list[RotationRow], overall: RotationRow,
+                          names: Mapping[int, str] | None = None) -> str:
+    """Fixed-width text of :func:`rotation_summary`'s rows."""
+    names = names or {}
+    width = max([24] + [len(str(names.get(r.obj_id, r.obj_id))) for r in rows])
+    head = (f"{'object':<{width}} {'n':>6} {'rot med':>9} {'rot p90':>9} {'kp err mm':>10} "
+            f"{'kp spread':>10}")
+
+    def line(label, r):
+        return (f"{label:<{width}} {r.count:>6d} {r.rot_median_deg:>9.1f} {r.rot_p90_deg:>9.1f} "
+                f"{r.kp_err_mm:>10.1f} {r.kp_spread_ratio:>10.2f}")
+
+    return "\n".join([head, "-" * len(head)]
+                     + [line(str(names.get(r.obj_id, r.obj_id)), r) for r in rows]
+                     + ["-" * len(head), line("all (non-symmetric rotations)", overall)])

@@ -55,11 +55,14 @@ from sim.errors import UserError
 LR_SCHEDULES = ("cosine", "step", "constant")
 #: Fields that may differ between a run and its ``--resume``.
 RESUMABLE_CHANGES = ("epochs", "num_workers", "device", "log_every", "tensorboard",
-                     "dist_backend", "amp", "amp_dtype", "sync_batchnorm")
+                     "dist_backend", "amp", "amp_dtype", "sync_batchnorm", "crop_cache",
+                     "crop_cache_dir")
 LOG_FIELDS = ("epoch", "step", "kind", "lr", "loss", "offset", "pose", "trans", "rot",
               "skipped", "val_adds_auc", "val_add_s_auc", "val_adds_below_2cm",
-              "val_add_s_below_01d", "val_count", "seconds")
-VAL_KEYS = ("adds_auc", "add_s_auc", "adds_below_2cm", "add_s_below_01d")
+              "val_add_s_below_01d", "val_rot_median_deg", "val_rot_p90_deg", "val_kp_err_mm",
+              "val_kp_spread_ratio", "val_floor_add_s_auc", "val_count", "seconds")
+VAL_KEYS = ("adds_auc", "add_s_auc", "adds_below_2cm", "add_s_below_01d", "rot_median_deg",
+            "rot_p90_deg", "kp_err_mm", "kp_spread_ratio", "floor_add_s_auc")
 LOSS_KEYS = ("loss", "offset", "pose", "trans", "rot")
 AMP_DTYPES = ("bf16", "fp16")
 DIST_BACKENDS = ("auto", "gloo", "nccl")
@@ -121,6 +124,9 @@ class TrainOptions:
                 "when no --val-split is given (0: no validation)"})
     val_max_samples: int = field(default=200, metadata={
         "help": "validate on at most this many (evenly spread) samples"})
+    max_train_scenes: Optional[int] = field(default=None, metadata={
+        "help": "train on the first N scenes of the split only (after the validation "
+                "scenes are held out; None: all)"})
     temperature: float = field(default=0.002, metadata={
         "help": "DOE softmax temperature, metres"})
     n_residual_points: Optional[int] = field(default=128, metadata={
@@ -129,6 +135,16 @@ class TrainOptions:
         "help": "model points scoring the DOE candidates (None: all)"})
     pose_loss_start_epoch: int = field(default=5, metadata={
         "help": "first epoch (0-based) with the DOE pose loss; before it offsets only"})
+    pose_weight_gradient: bool = field(default=False, metadata={
+        "help": "let the pose loss's gradient flow through the DOE candidate weights (the "
+                "residuals); off: the residuals are computed without gradient, as in the "
+                "published REDE code, and the gradient reaches the keypoints through the "
+                "candidate poses only"})
+    crop_cache: bool = field(default=True, metadata={
+        "help": "decode each training sample's crop once and augment the cached crop "
+                "(rede.crop_cache; ground-truth masks only)"})
+    crop_cache_dir: Optional[str] = field(default=None, metadata={
+        "help": "where the crop cache lives (default: $REDE_CACHE_DIR/crops)"})
     device: str = field(default="auto", metadata={"help": "cpu, cuda or auto"})
     max_steps_per_epoch: Optional[int] = field(default=None, metadata={
         "help": "stop each epoch after this many steps (None: whole split)"})
@@ -151,6 +167,8 @@ class TrainOptions:
         check_training_options(self)
         if not self.temperature > 0:
             raise ConfigError("temperature must be > 0")
+        if self.max_train_scenes is not None and self.max_train_scenes < 1:
+            raise ConfigError(f"max_train_scenes must be >= 1, got {self.max_train_scenes}")
         if self.pose_loss_start_epoch < 0:
             raise ConfigError("pose_loss_start_epoch must be >= 0")
         if self.amp_dtype not in AMP_DTYPES:
@@ -202,6 +220,7 @@ class SceneSubset:
         import numpy as np
 
         self.source = source
+        self.root, self.split = getattr(source, "root", None), getattr(source, "split", None)
         keep = np.isin(source.refs[:, 0], np.asarray(sorted(scene_ids), np.int64))
         self.indices = np.flatnonzero(keep)
         self.refs = source.refs[self.indices]
@@ -212,8 +231,10 @@ class SceneSubset:
     def obj_id(self, i: int) -> int:
         return self.source.obj_id(int(self.indices[i]))
 
-    def load(self, i: int):
-        return self.source.load(int(self.indices[i]))
+    def load(self, i: int, images=None):
+        if images is None:
+            return self.source.load(int(self.indices[i]))
+        return self.source.load(int(self.indices[i]), images=images)
 
 
 def split_scenes(scene_ids, fraction: float, seed: int) -> tuple[list[int], list[int]]:
@@ -251,6 +272,9 @@ def build_datasets(cfg: TrainConfig, data_root: Path, split: str):
         train_ids, val_ids = split_scenes(scenes, cfg.val_fraction, cfg.seed)
         source, val_source = SceneSubset(source, train_ids), SceneSubset(source, val_ids)
         desc = f"validation scenes {val_ids} of {split!r}"
+    if cfg.max_train_scenes is not None:
+        scenes = sorted(set(int(s) for s in source.refs[:, 0]))
+        source = SceneSubset(source, scenes[:cfg.max_train_scenes])
     name = str(Path(data_root) / split)
     train_ds = PoseDataset(source, objects, d, train=True, seed=cfg.seed, name=name)
     val_ds = None if val_source is None else PoseDataset(
@@ -369,7 +393,10 @@ def check_resume_config(cfg: TrainConfig, stored: dict, path: Path,
 def validate(estimator, val_ds, max_samples: int, batch_size: int, num_workers: int,
              progress: bool, dist=None) -> dict:
     """Mean-over-objects validation metrics {adds_auc, add_s_auc, adds_below_2cm,
-    add_s_below_01d, count} on at most ``max_samples`` evenly spread samples.
+    add_s_below_01d, count}, the learning diagnostics over all samples {rot_median_deg,
+    rot_p90_deg (non-symmetric objects), kp_err_mm, kp_spread_ratio} and the floor's
+    ADD(-S) AUC (true centroid + random rotation, ``floor_add_s_auc``) on at most
+    ``max_samples`` evenly spread samples.
 
     ``dist``: a :class:`rede.distributed.Dist`; each process estimates every N-th sample and
     the per-sample results are gathered, so that every process returns the same metrics.
@@ -387,8 +414,10 @@ def validate(estimator, val_ds, max_samples: int, batch_size: int, num_workers: 
                              batch_size, num_workers, progress, desc="validate")
         parts = dist.all_gather_object(mine)
         samples = {k: np.concatenate([part[k] for part in parts]) for k in mine}
-    mean = summarize(samples)["mean"]
-    return {**{k: float(mean[k]) for k in VAL_KEYS}, "count": int(mean["count"])}
+    summary = summarize(samples)
+    mean, rot = summary["mean"], summary["rotation"]["all"]
+    values = {**mean, **rot, "floor_add_s_auc": summary["floor"]["mean"]["add_s_auc"]}
+    return {**{k: float(values[k]) for k in VAL_KEYS}, "count": int(mean["count"])}
 
 
 def train(cfg: TrainConfig, data_root: str | Path, split: str, out_dir: str | Path,
@@ -462,6 +491,19 @@ def _train(cfg: TrainConfig, data_root: Path, split: str, out_dir: Path, progres
     device = dist.device
 
     objects, train_ds, val_ds, val_desc = build_datasets(cfg, data_root, split)
+    if cfg.crop_cache and cfg.data.mask_source == "gt":
+        from rede.crop_cache import build_crop_cache, default_cache_root
+
+        root = Path(cfg.crop_cache_dir) if cfg.crop_cache_dir else default_cache_root()
+        if main:                       # one process builds it, the others then open it
+            crops = build_crop_cache(train_ds.source, root, cfg.data.crop_size,
+                                     cfg.data.crop_scale, cfg.data.crop_margin,
+                                     workers=cfg.num_workers, progress=progress)
+        dist.barrier()
+        if not main:
+            crops = build_crop_cache(train_ds.source, root, cfg.data.crop_size,
+                                     cfg.data.crop_scale, cfg.data.crop_margin)
+        train_ds.use_crop_cache(crops)
     K = cfg.data.n_fps_keypoints + 1
     cfg = dataclasses.replace(cfg, network=dataclasses.replace(
         cfg.network, n_objects=len(objects), num_keypoints=K))
@@ -497,13 +539,22 @@ def _train(cfg: TrainConfig, data_root: Path, split: str, out_dir: Path, progres
 
     settings = EstimatorSettings(method="doe", temperature=cfg.temperature,
                                  n_residual_points=cfg.n_residual_points,
-                                 n_model_points=cfg.n_residual_model_points, seed=cfg.seed)
+                                 n_model_points=cfg.n_residual_model_points, seed=cfg.seed,
+                                 residual_grad=cfg.pose_weight_gradient)
     estimator = PoseEstimator(model, objects, cfg.data, settings, device)
     sym_T, sym_mask = symmetry_tables(objects, device)
     log = RunLog(out_dir / "log.csv", start_epoch if state is not None else 0,
                  cfg.tensorboard) if main else None
-    sampler = None if not dist.enabled else ShardSampler(
-        train_ds, dist.world_size, dist.rank, lambda e: epoch_seed(cfg.seed, e, 0))
+    # one sampler for every run (a one-process run is rank 0 of 1): each epoch's order is
+    # the shuffle a DataLoader would draw from epoch_seed(seed, epoch, 0), and the loader
+    # (with persistent workers) is made once
+    drop_last = len(train_ds) > cfg.batch_size
+    sampler = ShardSampler(train_ds, dist.world_size, dist.rank,
+                           lambda e: epoch_seed(cfg.seed, e, 0))
+    loader = DataLoader(
+        train_ds, batch_size=local_batch, sampler=sampler, num_workers=cfg.num_workers,
+        worker_init_fn=worker_init_fn, drop_last=drop_last,
+        persistent_workers=cfg.num_workers > 0)
     if progress:
         procs = f", {dist.world_size} processes ({dist.backend})" if dist.enabled else ""
         print(f"training on {len(train_ds)} samples of {data_root / split}, {val_desc} "
@@ -526,14 +577,7 @@ def _train(cfg: TrainConfig, data_root: Path, split: str, out_dir: Path, progres
                 group["lr"] = lr
             use_pose = cfg.loss.use_pose_loss and epoch >= cfg.pose_loss_start_epoch
             loss_cfg = dataclasses.replace(cfg.loss, use_pose_loss=use_pose)
-            drop_last = len(train_ds) > cfg.batch_size
-            if sampler is not None:
-                sampler.set_epoch(epoch)
-            loader = DataLoader(
-                train_ds, batch_size=local_batch, shuffle=sampler is None, sampler=sampler,
-                generator=torch.Generator().manual_seed(epoch_seed(cfg.seed, epoch, 0)),
-                num_workers=cfg.num_workers, worker_init_fn=worker_init_fn,
-                drop_last=drop_last, persistent_workers=False)
+            sampler.set_epoch(epoch)
             doe_gen = torch.Generator(device).manual_seed(epoch_seed(cfg.seed, epoch, 1,
                                                                      dist.rank))
             n_steps = len(loader) if cfg.max_steps_per_epoch is None else \
@@ -625,7 +669,11 @@ def _train(cfg: TrainConfig, data_root: Path, split: str, out_dir: Path, progres
                 msg = f"epoch {epoch + 1}/{cfg.epochs}: loss {row['loss']:.4f} lr {lr:.2e}"
                 if metric is not None:
                     msg += (f", val ADD-S AUC {row['val_adds_auc']:.1f} ADD(-S) AUC "
-                            f"{metric:.1f} ADD-S<2cm {row['val_adds_below_2cm']:.1f}")
+                            f"{metric:.1f} (floor {row['val_floor_add_s_auc']:.1f}) ADD-S<2cm "
+                            f"{row['val_adds_below_2cm']:.1f}, rotation median "
+                            f"{row['val_rot_median_deg']:.1f} deg, keypoint error "
+                            f"{row['val_kp_err_mm']:.1f} mm, spread "
+                            f"{row['val_kp_spread_ratio']:.2f}")
                 print(msg + (f", {skipped} non-finite steps skipped" if skipped else ""))
             if on_epoch_end is not None:
                 on_epoch_end(epoch, row)
