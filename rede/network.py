@@ -16,7 +16,10 @@ Pipeline (Hua et al., RA-L 2021, after Wang et al., DenseFusion, CVPR 2019):
    "gather at choose with index scaling" where it is strided);
 2. geometry embedding: a PointNet (shared per-point MLP = 1x1 ``conv1d``) on the points
    centred by their mean (translation invariance; offsets are translation invariant, so the
-   mean need not be added back to them: it is returned as ``center``);
+   mean need not be added back to them: it is returned as ``center``), in units of
+   ``point_scale`` metres (the offsets come out in the same unit and are scaled back), so
+   that with 0.1 m the geometry input and the offsets are of order 1, like the colour
+   features, instead of a few hundredths;
 3. dense fusion at two levels (``cat(geo_l, colour_l)`` for l = 1, 2) plus a global feature
    (two more per-point layers, averaged over the points) concatenated to every point;
 4. two heads (offsets, confidences), each a per-point MLP whose last layer is per object.
@@ -85,6 +88,11 @@ class NetworkConfig:
         "help": "width of the average-pooled global feature"})
     head_dims: Optional[tuple[int, ...]] = field(default=None, metadata={
         "help": "hidden widths of the offset and confidence heads"})
+    point_scale: float = field(default=1.0, metadata={
+        "help": "length unit of the point branch, metres: the centred points are divided by "
+                "it before the PointNet and the offset head's output is multiplied by it "
+                "(0.1: decimetres, inputs and outputs of order 1; 1.0: metres, as the first "
+                "models were trained)"})
 
     def resolved(self) -> "NetworkConfig":
         """A copy with every ``None`` field filled from :data:`PRESETS` (and validated)."""
@@ -96,6 +104,8 @@ class NetworkConfig:
         if len(cfg.cnn_widths) != want:
             raise ValueError(f"NetworkConfig.cnn_widths: preset {cfg.preset!r} wants {want} "
                              f"widths, got {cfg.cnn_widths}")
+        if not cfg.point_scale > 0:
+            raise ValueError(f"NetworkConfig.point_scale must be > 0 metres, got {cfg.point_scale}")
         if len(cfg.point_dims) != 2 or not cfg.head_dims:
             raise ValueError("NetworkConfig: point_dims needs 2 widths and head_dims at least 1")
         return cfg
@@ -373,9 +383,12 @@ class REDENet(nn.Module):
                              f"{obj.tolist()}")
         emb = self.embed(rgb, choose)
         center = points.mean(dim=1)
-        local, glob = self.feat(points - center.unsqueeze(1), emb)
+        scale = self.cfg.point_scale
+        local, glob = self.feat((points - center.unsqueeze(1)) / scale, emb)
         K = self.cfg.num_keypoints
         offsets = self.offset_head(local, glob, obj).view(B, N, K, 3)
+        if scale != 1.0:
+            offsets = offsets * scale
         conf = torch.sigmoid(self.conf_head(local, glob, obj))
         conf = conf / (CONF_EPS + conf.sum(dim=1, keepdim=True))
         return {"offsets": offsets, "conf": conf, "embedding": emb, "center": center}
