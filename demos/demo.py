@@ -449,6 +449,20 @@ def named_table(report: dict, names: dict[int, str]) -> str:
     return format_table(table, {i: f"{i} {n}" for i, n in names.items()})
 
 
+def rotation_paragraph(ev: dict, h) -> str:
+    """The network's rotation error (median, 90th percentile over the samples of objects that
+    are not symmetric) against the floor's, and its keypoint error and spread."""
+    rot = (ev.get("rotation") or {}).get("all")
+    if not rot:
+        return ""
+    floor = (ev.get("floor") or {}).get("rot_median_deg", float("nan"))
+    return h.paragraph(f"Rotation error of the {rot['count']} samples of non-symmetric "
+                       f"objects: median {rot['rot_median_deg']:.1f} deg, 90th percentile "
+                       f"{rot['rot_p90_deg']:.1f} deg (a random rotation: median "
+                       f"{floor:.1f} deg). Keypoints: mean error {rot['kp_err_mm']:.1f} mm, "
+                       f"spread ratio {rot['kp_spread_ratio']:.2f} (1 = the true size).")
+
+
 def write_demo_report(out: Path, summary: dict) -> Path:
     """``out/report.html`` from the demo's summary (paths in it relative to ``out``)."""
     from rede import report as h
@@ -474,10 +488,17 @@ def write_demo_report(out: Path, summary: dict) -> Path:
     summ = [[label, ev[key]["count"], ev[key]["adds_auc"], ev[key]["add_s_auc"],
              ev[key]["adds_below_2cm"], ev[key]["add_s_below_01d"]]
             for label, key in (("mean over objects", "mean"), ("all samples", "all"))]
+    if ev.get("floor"):
+        f = ev["floor"]["mean"]
+        summ.append(["floor: true centroid + random rotation (mean over objects)", f["count"],
+                     f["adds_auc"], f["add_s_auc"], f["adds_below_2cm"], f["add_s_below_01d"]])
     head = ["object", "n", "ADD-S AUC", "ADD(-S) AUC", "ADD-S < 2 cm", "ADD(-S) < 0.1 d"]
     accuracy = (h.table(head, obj_rows, summ)
                 + h.paragraph(f"{ev['failed']} of {ev['n_samples']} samples failed (counted "
-                              f"as wrong). Percentages; AUC over 0-10 cm.", note=True)
+                              f"as wrong). Percentages; AUC over 0-10 cm. The network alone "
+                              f"(DOE, no ICP); the floor row scores the true centroid with a "
+                              f"uniformly random rotation on the same samples.", note=True)
+                + rotation_paragraph(ev, h)
                 + h.gallery([(p, c) for p, c in ev["plots"]], width=520)
                 + h.paragraph("Full report: ", True, h.link(ev["json"])))
     overlays = h.paragraph("Model silhouettes under the true pose (green) and REDE's estimate "
@@ -585,9 +606,13 @@ def run_demo(cfg: DemoConfig, command: str = "", shipped: Path = SHIPPED_YCB_MOD
                       plots_dir=report / "plots", device=device, seed=cfg.seed, progress=True)
         print(f"    {ev['settings']['n_samples']} samples ({ev['failed']} failed)")
         print(named_table(ev, names))
+        print(ev["floor_text"])
+        print(ev["rotation_text"])
         summary["eval"] = {
             "objects": [{**r, "name": names.get(r["obj_id"], "")} for r in ev["objects"]],
             "mean": ev["mean"], "all": ev["all"], "failed": ev["failed"],
+            "floor": {"mean": ev["floor"]["mean"], "rot_median_deg": ev["floor"]["rot_median_deg"]},
+            "rotation": ev["rotation"],
             "n_samples": ev["settings"]["n_samples"], "json": report / "eval.json",
             "plots": [(Path(p), c) for p, c in zip(ev["plots"], (
                 "accuracy against the ADD-S / ADD(-S) threshold",

@@ -177,12 +177,32 @@ class CropCache:
         return self._arrays
 
     def __getstate__(self):
-        return {"folder": self.folder, "side": self.side, "n": self.n, "_arrays": None}
+        return {"folder": self.folder, "side": self.side, "n": self.n, "_arrays": None,
+                "rows": self.rows}
+
+    rows = None      # a view's rows of the whole cache (see :meth:`view`)
 
     def __len__(self) -> int:
-        return self.n
+        return self.n if self.rows is None else len(self.rows)
+
+    def view(self, refs) -> "CropCache":
+        """The crops of the samples ``refs`` ((n, >= 3) scene_id, im_id, gt_id rows, e.g. a
+        :class:`rede.train.SceneSubset`'s), in that order: one cache of a whole split serves
+        every subset of it (held-out scenes, objects, the first scenes)."""
+        frames = self._open()["frame"]
+        where = {tuple(r): i for i, r in enumerate(np.asarray(frames).tolist())}
+        try:
+            rows = np.array([where[tuple(r[:3])] for r in np.asarray(refs).tolist()], np.int64)
+        except KeyError as e:
+            raise KeyError(f"sample {e.args[0]} is not in the crop cache {self.folder}") from None
+        out = CropCache.__new__(CropCache)
+        out.__dict__.update(self.__getstate__())
+        out.rows = rows
+        return out
 
     def __getitem__(self, i: int) -> CachedCrop:
+        if self.rows is not None:
+            i = int(self.rows[i])
         a = self._open()
         fr = a["frame"][i]
         return CachedCrop(np.asarray(a["rgb"][i]),

@@ -49,6 +49,9 @@ class LossConfig:
         "help": "smooth-L1 threshold in metres (quadratic below, linear above; 0 = L1)"})
     use_pose_loss: bool = field(default=True, metadata={
         "help": "add the pose loss (needs the DOE pose); off = offset loss only"})
+    symmetric_offsets: bool = field(default=True, metadata={
+        "help": "symmetric objects: offsets to the keypoints of the symmetry-equivalent pose "
+                "that the prediction is closest to (off: always the annotated pose's)"})
 
     def __post_init__(self):
         for name in ("alpha", "beta", "smooth_l1_beta"):
@@ -62,6 +65,33 @@ def offset_loss(offsets: Tensor, targets: Tensor, smooth_l1_beta: float = 1.0) -
         raise ValueError(f"offset_loss: prediction {tuple(offsets.shape)} and target "
                          f"{tuple(targets.shape)} differ")
     return F.smooth_l1_loss(offsets, targets.to(offsets.dtype), beta=smooth_l1_beta)
+
+
+def symmetric_offset_loss(offsets: Tensor, points: Tensor, keypoints: Tensor, R_gt: Tensor,
+                          t_gt: Tensor, sym_transforms: Tensor, sym_mask: Tensor,
+                          smooth_l1_beta: float = 1.0) -> Tensor:
+    """The offset loss against the closest of the symmetry-equivalent keypoint sets.
+
+    offsets (B, N, K, 3) predicted, points (B, N, 3) camera metres, keypoints (B, K, 3) model
+    frame, R_gt (B, 3, 3), t_gt (B, 3), sym_transforms (B, S, 4, 4) model -> model (identity
+    first; for a continuous symmetry, rotations about its axis in steps), sym_mask (B, S) bool
+    -> scalar: ``mean_b min_s mean smooth_l1(offsets, targets_s)`` with
+    ``targets_s = R_gt (S_R kp + S_t) + t_gt - point``.  A pose that is right up to the
+    object's symmetry is then right for the votes too: without it, the votes of a symmetric
+    object are pulled towards the average of its equivalent keypoint sets, its centre.  With
+    only the identity in every row this is :func:`offset_loss`.
+    """
+    used = max(1, int(sym_mask.sum(1).max()))       # real rows come first: drop the padding
+    T, sym_mask = sym_transforms[:, :used].to(offsets.dtype), sym_mask[:, :used]
+    kp = keypoints.to(offsets.dtype)
+    kp_s = kp.unsqueeze(1) @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]  # (B,S,K,3)
+    posed = kp_s @ R_gt.to(offsets.dtype).unsqueeze(1).transpose(-1, -2) \
+        + t_gt.to(offsets.dtype)[:, None, None]
+    targets = posed.unsqueeze(2) - points.to(offsets.dtype)[:, None, :, None]   # (B,S,N,K,3)
+    per = F.smooth_l1_loss(offsets.unsqueeze(1).expand_as(targets), targets.detach(),
+                           beta=smooth_l1_beta, reduction="none").mean(dim=(2, 3, 4))
+    per = torch.where(sym_mask.to(per.device).bool(), per, torch.full_like(per, torch.inf))
+    return per.min(dim=1).values.mean()
 
 
 def rotation_distance(R: Tensor, R_gt: Tensor) -> Tensor:
@@ -136,17 +166,25 @@ def pose_terms(R: Tensor, t: Tensor, R_gt: Tensor, t_gt: Tensor, symmetric: Tens
 def rede_loss(offsets: Tensor, kp_targets: Tensor, R: Tensor | None, t: Tensor | None,
               R_gt: Tensor, t_gt: Tensor, symmetric: Tensor, model_points: Tensor,
               cfg: LossConfig | None = None, sym_transforms: Tensor | None = None,
-              sym_mask: Tensor | None = None) -> dict[str, Tensor]:
+              sym_mask: Tensor | None = None, offset_symmetries: dict | None = None
+              ) -> dict[str, Tensor]:
     """The REDE loss for a batch.
 
     offsets, kp_targets (B, N, K, 3) metres; R, R_gt (B, 3, 3); t, t_gt (B, 3) metres (``R``,
     ``t`` may be None when ``cfg.use_pose_loss`` is off); symmetric (B,) bool; model_points
     (B, M, 3) model frame, metres; sym_transforms (B, S, 4, 4) / sym_mask (B, S): see
-    :func:`pose_terms` -> dict of scalars ``total, offset, pose, trans, rot`` (the last three
-    batch means; zero when no pose is given).
+    :func:`pose_terms`; ``offset_symmetries``: {"points" (B, N, 3), "keypoints" (B, K, 3),
+    "transforms" (B, S', 4, 4), "mask" (B, S')} for :func:`symmetric_offset_loss` (used when
+    ``cfg.symmetric_offsets``; None: the plain offset loss) -> dict of scalars ``total,
+    offset, pose, trans, rot`` (the last three batch means; zero when no pose is given).
     """
     cfg = cfg or LossConfig()
-    off = offset_loss(offsets, kp_targets, cfg.smooth_l1_beta)
+    if cfg.symmetric_offsets and offset_symmetries is not None:
+        o = offset_symmetries
+        off = symmetric_offset_loss(offsets, o["points"], o["keypoints"], R_gt, t_gt,
+                                    o["transforms"], o["mask"], cfg.smooth_l1_beta)
+    else:
+        off = offset_loss(offsets, kp_targets, cfg.smooth_l1_beta)
     zero = off.new_zeros(())
     if R is None or t is None:
         if cfg.use_pose_loss:

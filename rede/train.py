@@ -282,6 +282,25 @@ def build_datasets(cfg: TrainConfig, data_root: Path, split: str):
     return objects, train_ds, val_ds, desc
 
 
+def split_crop_cache(cfg: TrainConfig, data_root: Path, split: str, source, dist,
+                     progress: bool = False):
+    """The :class:`rede.crop_cache.CropCache` of the whole ``split`` (every object, every
+    scene), viewed as the samples of ``source``: one cache serves every subset of a split.
+    Built by the main process (``dist``: :class:`rede.distributed.Dist`), opened by the
+    others."""
+    from rede.crop_cache import build_crop_cache, default_cache_root
+    from rede.data import BOPFrameSource
+
+    d = cfg.data
+    root = Path(cfg.crop_cache_dir) if cfg.crop_cache_dir else default_cache_root()
+    whole = BOPFrameSource(data_root, split, d.min_visib_fract, d.min_valid_points)
+    args = (whole, root, d.crop_size, d.crop_scale, d.crop_margin)
+    crops = build_crop_cache(*args, workers=cfg.num_workers, progress=progress) \
+        if dist.is_main else None
+    dist.barrier()                   # one process builds it, the others then open it
+    return (build_crop_cache(*args) if crops is None else crops).view(source.refs)
+
+
 def symmetry_tables(objects, device):
     """Per head index: (n_obj, S, 4, 4) model -> model transforms (identity first, then the
     discrete symmetries, identity-padded) and (n_obj, S) bool mask; (None, None) when no
@@ -299,6 +318,41 @@ def symmetry_tables(objects, device):
         if len(s):
             T[k, 1:1 + len(s)] = torch.tensor(s.tolist(), dtype=torch.float32)
             mask[k, 1:1 + len(s)] = True
+    return T.to(device), mask.to(device)
+
+
+def offset_symmetry_tables(objects, device, continuous_steps: int = 36):
+    """Per head index: (n_obj, S, 4, 4) model -> model transforms for the symmetric offset
+    loss (:func:`rede.loss.symmetric_offset_loss`): the identity, the discrete symmetries
+    and, for a continuous one, rotations about its axis (through its offset point) in
+    ``360 / continuous_steps`` degree steps; with the (n_obj, S) bool mask of the real rows.
+    (None, None) when no object is symmetric."""
+    import numpy as np
+    import torch
+
+    rows = []
+    for i in objects.obj_ids:
+        o = objects[i]
+        ts = [np.eye(4)] + [np.asarray(s, np.float64) for s in o.sym_discrete]
+        for axis, offset in o.sym_continuous:
+            a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+            c = np.asarray(offset, np.float64)
+            for k in range(1, continuous_steps):
+                th = 2 * np.pi * k / continuous_steps
+                A = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+                R = np.eye(3) + np.sin(th) * A + (1 - np.cos(th)) * A @ A
+                T = np.eye(4)
+                T[:3, :3], T[:3, 3] = R, c - R @ c
+                ts.append(T)
+        rows.append(ts)
+    S = max(len(r) for r in rows)
+    if S == 1:
+        return None, None
+    T = torch.eye(4, dtype=torch.float32).repeat(len(rows), S, 1, 1)
+    mask = torch.zeros(len(rows), S, dtype=torch.bool)
+    for k, ts in enumerate(rows):
+        T[k, :len(ts)] = torch.tensor(np.stack(ts), dtype=torch.float32)
+        mask[k, :len(ts)] = True
     return T.to(device), mask.to(device)
 
 
@@ -492,18 +546,8 @@ def _train(cfg: TrainConfig, data_root: Path, split: str, out_dir: Path, progres
 
     objects, train_ds, val_ds, val_desc = build_datasets(cfg, data_root, split)
     if cfg.crop_cache and cfg.data.mask_source == "gt":
-        from rede.crop_cache import build_crop_cache, default_cache_root
-
-        root = Path(cfg.crop_cache_dir) if cfg.crop_cache_dir else default_cache_root()
-        if main:                       # one process builds it, the others then open it
-            crops = build_crop_cache(train_ds.source, root, cfg.data.crop_size,
-                                     cfg.data.crop_scale, cfg.data.crop_margin,
-                                     workers=cfg.num_workers, progress=progress)
-        dist.barrier()
-        if not main:
-            crops = build_crop_cache(train_ds.source, root, cfg.data.crop_size,
-                                     cfg.data.crop_scale, cfg.data.crop_margin)
-        train_ds.use_crop_cache(crops)
+        train_ds.use_crop_cache(split_crop_cache(cfg, data_root, split, train_ds.source,
+                                                 dist, progress))
     K = cfg.data.n_fps_keypoints + 1
     cfg = dataclasses.replace(cfg, network=dataclasses.replace(
         cfg.network, n_objects=len(objects), num_keypoints=K))
@@ -543,6 +587,7 @@ def _train(cfg: TrainConfig, data_root: Path, split: str, out_dir: Path, progres
                                  residual_grad=cfg.pose_weight_gradient)
     estimator = PoseEstimator(model, objects, cfg.data, settings, device)
     sym_T, sym_mask = symmetry_tables(objects, device)
+    off_T, off_mask = offset_symmetry_tables(objects, device)
     log = RunLog(out_dir / "log.csv", start_epoch if state is not None else 0,
                  cfg.tensorboard) if main else None
     # one sampler for every run (a one-process run is rank 0 of 1): each epoch's order is
@@ -600,10 +645,14 @@ def _train(cfg: TrainConfig, data_root: Path, split: str, out_dir: Path, progres
                                         b["model_points"], settings, doe_gen)
                 T = None if sym_T is None else sym_T[b["obj_index"]]
                 M = None if sym_mask is None else sym_mask[b["obj_index"]]
+                off_sym = None if off_T is None else {
+                    "points": b["points"], "keypoints": b["keypoints"],
+                    "transforms": off_T[b["obj_index"]], "mask": off_mask[b["obj_index"]]}
                 losses = rede_loss(out["offsets"], b["kp_targets"],
                                    None if est is None else est.R,
                                    None if est is None else est.t, b["R"], b["t"],
-                                   b["symmetric"], b["model_points"], loss_cfg, T, M)
+                                   b["symmetric"], b["model_points"], loss_cfg, T, M,
+                                   off_sym)
                 optimizer.zero_grad(set_to_none=True)
                 finite = torch.isfinite(losses["total"].detach())
                 if dist.enabled:        # skip a step in every process, or in none

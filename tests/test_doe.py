@@ -331,3 +331,28 @@ def test_estimate_pose_on_cuda_matches_cpu(box):
     assert torch.allclose(gpu.R.cpu(), cpu.R, atol=1e-4)
     assert torch.allclose(gpu.t.cpu(), cpu.t, atol=1e-5)
     assert torch.allclose(gpu.residuals.cpu(), cpu.residuals, atol=1e-5)
+
+
+def test_residuals_without_gradient_hold_the_weights_fixed(box):
+    """residual_grad=False: the pose is the same, the weights carry no gradient, and the
+    gradient is that of the weighted candidates with the weights as constants."""
+    inp, R, t, _ = _case(box, 61, n_scene=200, kp_noise=0.004, vote_noise=0.01)
+    grads, ests = [], []
+    for residual_grad in (True, False):
+        offsets = inp["offsets"].clone().requires_grad_(True)
+        est = doe.estimate_pose(**{**inp, "offsets": offsets}, residual_grad=residual_grad,
+                                temperature=0.002, generator=torch.Generator().manual_seed(0))
+        loss = (est.R - R).square().sum() + (est.t - t).square().sum()
+        grads.append(torch.autograd.grad(loss, offsets)[0])
+        ests.append(est)
+    torch.testing.assert_close(ests[0].R, ests[1].R)
+    assert ests[0].weights.requires_grad and not ests[1].weights.requires_grad
+    # with the weights held fixed, the gradient is that of the candidates' weighted mean
+    offsets = inp["offsets"].clone().requires_grad_(True)
+    kps = doe.aggregate_keypoints(inp["points"], offsets, inp["conf"])
+    Rc, tc = doe.solver_bank(inp["model_kps"], kps)
+    w = ests[1].weights
+    Rm, tm = doe._aggregate(Rc, tc, ests[1].residuals, w)
+    loss = (Rm - R).square().sum() + (tm - t).square().sum()
+    torch.testing.assert_close(grads[1], torch.autograd.grad(loss, offsets)[0])
+    assert not torch.allclose(grads[0], grads[1])

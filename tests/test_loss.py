@@ -179,3 +179,34 @@ def test_batch_terms_equal_per_sample_terms():
 def test_config_rejects_negative_weights():
     with pytest.raises(ValueError, match="alpha"):
         LossConfig(alpha=-1.0)
+
+
+def test_symmetric_offset_loss_takes_the_closest_equivalent_pose():
+    import roma
+
+    from rede.loss import offset_loss, symmetric_offset_loss
+
+    g = torch.Generator().manual_seed(0)
+    B, N, K = 3, 50, 9
+    kps = torch.randn(B, K, 3, generator=g, dtype=torch.float64) * 0.05
+    R_gt = roma.random_rotmat(B, generator=g, dtype=torch.float64)
+    t_gt = torch.tensor([0.0, 0.0, 0.8], dtype=torch.float64).expand(B, 3)
+    pts = torch.randn(B, N, 3, generator=g, dtype=torch.float64) * 0.03 + t_gt[:, None]
+    flip = torch.eye(4, dtype=torch.float64)
+    flip[0, 0] = flip[1, 1] = -1.0                           # a half turn about z
+    T = torch.stack([torch.eye(4, dtype=torch.float64), flip]).expand(B, 2, 4, 4)
+    mask = torch.tensor([[True, True], [True, True], [True, False]])
+    flipped = (kps @ flip[:3, :3].T) @ R_gt.transpose(1, 2) + t_gt[:, None]
+    straight = kps @ R_gt.transpose(1, 2) + t_gt[:, None]
+    offsets = flipped[:, None] - pts[:, :, None]             # votes for the flipped pose
+    targets = straight[:, None] - pts[:, :, None]
+    per = symmetric_offset_loss(offsets, pts, kps, R_gt, t_gt, T, mask, 0.01)
+    # samples 0 and 1 may take the flip (no loss); sample 2 has no symmetry
+    plain = torch.stack([offset_loss(offsets[i:i + 1], targets[i:i + 1], 0.01)
+                         for i in range(B)])
+    assert plain.min() > 0.01
+    torch.testing.assert_close(per, plain[2] / 3)
+    # identity-only rows give the plain loss
+    only_id = torch.tensor([[True, False]] * B)
+    torch.testing.assert_close(symmetric_offset_loss(offsets, pts, kps, R_gt, t_gt, T, only_id,
+                                                     0.01), offset_loss(offsets, targets, 0.01))

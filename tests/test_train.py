@@ -57,6 +57,13 @@ def test_run_folder_log_and_best_checkpoint(trained):
     assert any(r["kind"] == "step" for r in rows)
     val = [float(r["val_add_s_auc"]) for r in epochs]
     assert all(0 <= v <= 100 for v in val) and int(epochs[0]["val_count"]) > 0
+    # the learning diagnostics: keypoints, floor, rotation (the box is not symmetric)
+    for r in epochs:
+        assert 0 < float(r["val_kp_err_mm"]) < 500 and 0 < float(r["val_kp_spread_ratio"]) < 5
+        assert 0 <= float(r["val_rot_median_deg"]) <= float(r["val_rot_p90_deg"]) <= 180
+        assert 0 <= float(r["val_floor_add_s_auc"]) <= 100
+    # the trained keypoints are closer to the truth than the first epoch's
+    assert float(epochs[-1]["val_kp_err_mm"]) < float(epochs[0]["val_kp_err_mm"])
     assert result["best_metric"] == pytest.approx(max(val), abs=1e-4)
     best = load_checkpoint(out / "best.pt")
     assert best["optimizer"] is None
