@@ -14,8 +14,9 @@ arms can be made from it (docs/learning.md).
 
 The learning sanity check (issue: the network must learn orientation) is this bench on three
 asymmetric objects (mustard bottle 5, banana 10, power drill 15), a few hundred samples and
-no augmentation: ``--sanity`` sets those and the budget; it passes when the median rotation
-error on the training samples is under 10 degrees.
+no augmentation: ``--sanity`` sets those and the budget (45 passes over the ~430 samples of
+the first 40 scenes, about 1200 steps); it passes when the median rotation error on the
+training samples is under 10 degrees.
 
 Use one torch thread per run on the 2-core machine (``--threads 1``, the default).
 """
@@ -30,8 +31,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-SANITY = dict(obj_ids=[5, 10, 15], scenes=40, steps=1200, epochs=12,
-              sets=["data.augment=false", "pose_loss_start_epoch=1000"])
+SANITY = dict(obj_ids=[5, 10, 15], scenes=40, steps=1200, epochs=45,
+              sets=["data.augment=false", "pose_loss_start_epoch=1000", "val_max_samples=50"])
 
 
 def parse_value(text: str):
@@ -89,7 +90,9 @@ def main(argv=None) -> int:
     p.add_argument("--obj-ids", type=int, nargs="+", help="objects to train on (default: all)")
     p.add_argument("--scenes", type=int, help="first N training scenes (default: all)")
     p.add_argument("--steps", type=int, default=1500, help="training steps")
-    p.add_argument("--epochs", type=int, default=6, help="epochs the steps are spread over")
+    p.add_argument("--epochs", type=int, default=6,
+                   help="epochs the steps are spread over (an epoch is at most one pass over "
+                        "the samples: with few samples, give more epochs)")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--config", type=Path, help="TrainConfig YAML (default: the shipped recipe)")
     p.add_argument("--set", dest="sets", action="append", default=[],
@@ -118,7 +121,7 @@ def main(argv=None) -> int:
             a.steps, a.epochs = SANITY["steps"], SANITY["epochs"]
     recipe = a.config or Path(__file__).resolve().parents[1] / "configs/ycb_sim/train.yaml"
     cfg = build_config(TrainConfig, None, recipe)
-    per_epoch = max(1, a.steps // a.epochs)
+    per_epoch = max(1, a.steps // a.epochs)     # (fewer when an epoch is shorter)
     cfg = dataclasses.replace(cfg, epochs=a.epochs, max_steps_per_epoch=per_epoch,
                               batch_size=a.batch_size, num_workers=a.workers,
                               max_train_scenes=a.scenes, val_max_samples=100,

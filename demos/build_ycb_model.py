@@ -5,7 +5,8 @@
 Stages (each resumes where an interrupted run stopped; all settings in configs/ycb_sim/):
 1. ``rede datagen`` the training split (seed 1000) and a held-out test split of heavy clutter
    (6-10 objects per scene, seed 2000);
-2. ``rede train`` the light estimator (configs/ycb_sim/train.yaml, one torch thread);
+2. ``rede train`` the light estimator (configs/ycb_sim/train.yaml, one torch thread),
+   resuming the run committed in ``checkpoints/ycb_light/run/`` when there is one;
 3. ``rede train-refiner`` the iterative refiner on the estimator's poses;
 4. ``rede eval`` and ``rede eval --ablation`` on the test split; the checkpoint, its configs
    and the report (JSON and plots) are copied to ``checkpoints/ycb_light/``.
@@ -30,6 +31,30 @@ def rede(*args) -> None:
         raise SystemExit(f"rede {args[0]} failed with exit code {rc}")
 
 
+def seed_run(run: Path, committed: Path) -> None:
+    """Start ``run`` from the training run committed beside the shipped model
+    (``checkpoints/ycb_light/run/``: last.pt, log.csv, config.yaml), when ``run`` has no
+    checkpoint of its own and the committed one was trained with the recipe's config: a
+    fresh clone, on any machine, then resumes the training where it was committed."""
+    import yaml
+
+    if (run / "last.pt").is_file() or not (committed / "last.pt").is_file():
+        return
+    want = yaml.safe_load((CONFIGS / "train.yaml").read_text())
+    have = yaml.safe_load((committed / "config.yaml").read_text())
+    differ = [k for k, v in want.items() if k not in ("epochs", "num_workers") and
+              (have.get(k) != v if not isinstance(v, dict)
+               else any(have.get(k, {}).get(kk) != vv for kk, vv in v.items()))]
+    if differ:
+        print(f"not resuming from {committed}: its config differs from the recipe in {differ}")
+        return
+    run.mkdir(parents=True, exist_ok=True)
+    for name in ("last.pt", "log.csv", "config.yaml"):
+        if (committed / name).is_file():
+            shutil.copyfile(committed / name, run / name)
+    print(f"resuming the committed training run {committed} in {run}")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--objects", default=os.environ.get("REDE_YCB_DIR"), required="REDE_YCB_DIR" not in os.environ,
@@ -47,6 +72,7 @@ def main(argv=None) -> int:
         rede("datagen", "--config", CONFIGS / f"datagen_{split}.yaml", "--objects", a.objects,
              "--out", a.data, "--resume")
     est_run, ref_run = a.runs / "ycb_sim", a.runs / "ycb_sim_refiner"
+    seed_run(est_run, a.ship / "run")
     train_args = ["--data", a.data, "--split", "train", "--out", est_run, "--config",
                   CONFIGS / "train.yaml", "--threads", "1"]
     rede("train", *train_args, *(["--resume"] if (est_run / "last.pt").is_file() else []))
