@@ -211,20 +211,27 @@ def generate(objects: str, root: Path, split: str, scenes: int, views: int, seed
 
 # ----------------------------------------------------------------------- training
 
+#: Fraction of the demo's epochs trained with the DOE pose loss (the last ones), as in the
+#: shipped recipe: it helps a little but doubles a step's cost (docs/learning.md).
+POSE_FRACTION = 0.25
+
+
 def plan_training(total_steps: int, steps_per_epoch: int = 40, max_epochs: int = 25
                   ) -> tuple[int, int, int]:
     """Split ``total_steps`` into (epochs, steps per epoch, first epoch of the pose loss):
     at most ``max_epochs`` epochs of about ``steps_per_epoch`` steps, the DOE pose loss on
-    for the last 60 % of the epochs (at least the last one)."""
+    for the last :data:`POSE_FRACTION` of the epochs (at least the last one)."""
     epochs = max(1, min(max_epochs, round(total_steps / steps_per_epoch)))
     if total_steps >= 2:
         epochs = max(2, epochs)
     per_epoch = max(1, total_steps // epochs)
-    return epochs, per_epoch, min(epochs - 1, max(1, round(0.4 * epochs))) if epochs > 1 else 0
+    if epochs == 1:
+        return epochs, per_epoch, 0
+    return epochs, per_epoch, min(epochs - 1, max(1, round((1 - POSE_FRACTION) * epochs)))
 
 
 def steps_in_budget(seconds: float, seconds_per_pose_step: float,
-                    offset_cost: float = 0.5, pose_fraction: float = 0.6) -> int:
+                    offset_cost: float = 0.5, pose_fraction: float = POSE_FRACTION) -> int:
     """Training steps that fit in ``seconds`` when a step with the pose loss takes
     ``seconds_per_pose_step`` and an offset-only step ``offset_cost`` of that."""
     mean = seconds_per_pose_step * (pose_fraction + (1 - pose_fraction) * offset_cost)

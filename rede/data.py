@@ -172,6 +172,26 @@ def normalize_rgb(rgb: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(x.transpose(2, 0, 1))
 
 
+def _sample_roi(rgb_r: np.ndarray, depth_r: np.ndarray, mask_r: np.ndarray, cfg: DataConfig,
+                rng: np.random.Generator, augment: AugmentConfig | None):
+    """Occluders on a region, then ``cfg.num_points`` of its masked pixels with valid depth
+    and their (noisy) depths -> (rgb_r, depth_r, us_all, vs_all, us, vs, z), region pixel
+    coordinates; None when too few pixels are usable.  The random draws, in this order, are
+    those of :func:`crop_and_sample` and :func:`sample_cached_crop` alike."""
+    if augment is not None:
+        rgb_r, depth_r, mask_r = augment_roi(rgb_r, depth_r, mask_r, rng, augment)
+    vs_all, us_all = np.nonzero(mask_r & valid_depth(depth_r))
+    if len(us_all) < max(MIN_POINTS, cfg.min_valid_points):
+        return None
+    sel = sample_indices(len(us_all), cfg.num_points, rng)
+    us, vs = us_all[sel], vs_all[sel]
+    z = depth_r[vs, us]
+    if augment is not None and augment.depth_noise_std > 0:
+        z = add_depth_noise(z, rng, augment.depth_noise_std)
+        z = np.where(z > 0, z, depth_r[vs, us])    # never turn a valid depth invalid
+    return rgb_r, depth_r, us_all, vs_all, us, vs, z
+
+
 def crop_and_sample(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: np.ndarray,
                     cfg: DataConfig, rng: np.random.Generator | None = None,
                     augment: AugmentConfig | None = None) -> dict | None:
@@ -192,19 +212,12 @@ def crop_and_sample(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: np.
     if w == 0 or h == 0:
         return None
     box = square_box((x, y, w, h), cfg.crop_scale, cfg.crop_margin)
-    rgb_r, depth_r, mask_r = extract_roi(rgb, box), extract_roi(depth, box), extract_roi(mask, box)
-    if augment is not None:
-        rgb_r, depth_r, mask_r = augment_roi(rgb_r, depth_r, mask_r, rng, augment)
-    vs_all, us_all = np.nonzero(mask_r & valid_depth(depth_r))
-    n_valid = len(us_all)
-    if n_valid < max(MIN_POINTS, cfg.min_valid_points):
+    roi = _sample_roi(extract_roi(rgb, box), extract_roi(depth, box), extract_roi(mask, box),
+                      cfg, rng, augment)
+    if roi is None:
         return None
-    sel = sample_indices(n_valid, cfg.num_points, rng)
-    us, vs = us_all[sel], vs_all[sel]
-    z = depth_r[vs, us]
-    if augment is not None and augment.depth_noise_std > 0:
-        z = add_depth_noise(z, rng, augment.depth_noise_std)
-        z = np.where(z > 0, z, depth_r[vs, us])    # never turn a valid depth invalid
+    rgb_r, depth_r, us_all, vs_all, us, vs, z = roi
+    n_valid = len(us_all)
     points = backproject(us + box[0], vs + box[1], z, K).astype(np.float32)
     side, S = int(box[2] - box[0]), int(cfg.crop_size)
     scale = S / side
@@ -241,19 +254,11 @@ def sample_cached_crop(crop, cfg: DataConfig, rng: np.random.Generator,
     """
     from rede.crop_cache import source_pixels
 
-    rgb_r, depth_r, mask_r = crop.rgb, crop.depth, crop.mask
-    if augment is not None:
-        rgb_r, depth_r, mask_r = augment_roi(rgb_r, depth_r, mask_r, rng, augment)
-    vs_all, us_all = np.nonzero(mask_r & valid_depth(depth_r))
-    n_valid = len(us_all)
-    if n_valid < max(MIN_POINTS, cfg.min_valid_points):
+    roi = _sample_roi(crop.rgb, crop.depth, crop.mask, cfg, rng, augment)
+    if roi is None:
         return None
-    sel = sample_indices(n_valid, cfg.num_points, rng)
-    us, vs = us_all[sel], vs_all[sel]
-    z = depth_r[vs, us]
-    if augment is not None and augment.depth_noise_std > 0:
-        z = add_depth_noise(z, rng, augment.depth_noise_std)
-        z = np.where(z > 0, z, depth_r[vs, us])
+    rgb_r, _, us_all, _, us, vs, z = roi
+    n_valid = len(us_all)
     side, S = rgb_r.shape[0], int(cfg.crop_size)
     pu, pv = source_pixels(crop.box, side)
     points = backproject(pu[us], pv[vs], z, crop.K).astype(np.float32)

@@ -157,13 +157,14 @@ def test_object_and_model_choice(demo, cache_dir, tmp_path):
 
 
 def test_training_plan_fits_the_budget(demo):
-    assert demo.plan_training(1000) == (25, 40, 10)
+    assert demo.plan_training(1000) == (25, 40, 19)     # pose loss for the last quarter
     assert demo.plan_training(4) == (2, 2, 1)
     assert demo.plan_training(1)[0] == 1
     for total in (3, 37, 250, 5000):
         epochs, per_epoch, start = demo.plan_training(total)
         assert epochs * per_epoch <= total and 0 <= start < epochs
-    assert demo.steps_in_budget(60.0, 0.5) == 150       # pose steps 0.5 s, offset-only 0.25 s
+    # pose steps 0.5 s on a quarter of the steps, offset-only 0.25 s on the rest
+    assert demo.steps_in_budget(60.0, 0.5) == 192
     with pytest.raises(ConfigError, match="train-minutes"):
         demo.DemoConfig(train_minutes=0)
 
