@@ -1,11 +1,15 @@
 """REDE's training loss: keypoint-offset regression plus a pose loss through the DOE.
 
 ``total = offset + beta * mean_b(trans_b + alpha * rot_b)`` (Hua et al., RA-L 2021; the
-published code trains on ``10 * offset + (trans + 0.01 rot)``, the same balance):
+published code trains on ``10 * mean(0.5 d^2) + (trans + 0.01 rot)``, which weighs the pose
+term far more: the recipe keeps ``beta = 0.1`` with a smooth-L1 offset loss and computes the
+DOE residuals without gradient, see docs/learning.md for the runs):
 
 - ``offset``: smooth-L1 between predicted and target point -> keypoint offsets, a plain mean
   over batch, points, keypoints and coordinates (the published code's vertex loss; its
   ``sigma = 1`` is ``smooth_l1_beta = 1.0`` metre, i.e. ``0.5 d^2`` for every realistic error);
+  for a symmetric object, against the symmetry-equivalent keypoint set closest to the
+  prediction (:func:`symmetric_offset_loss`, ``symmetric_offsets``);
 - ``trans = |t - t_gt|`` (metres) and ``rot = |R R_gt^T - I|_F`` (dimensionless, ``2 sqrt(2)
   sin(theta / 2)`` for a rotation error ``theta``), with ``(R, t)`` the DOE's pose, which
   maps model points to the camera, ``s = R m + t``.

@@ -4,12 +4,19 @@ One step: the network predicts per-point keypoint offsets and confidences
 (:class:`rede.network.REDENet`), the DOE turns them into a pose (:func:`rede.api.predict_pose`,
 the inference code path, with random point subsets for speed), and :func:`rede.loss.rede_loss`
 combines the offset loss with the pose loss.  As in the paper the pose loss is switched on
-only from epoch ``pose_loss_start_epoch`` (0-based), once the offsets are reasonable.
+only from epoch ``pose_loss_start_epoch`` (0-based), once the offsets are reasonable; the
+DOE residuals that weight its candidates are computed without gradient unless
+``pose_weight_gradient`` (their gradient is mostly sampling noise, docs/learning.md).
+Samples come from a crop cache of the split (:mod:`rede.crop_cache`, ``crop_cache``) built
+once before the first epoch, and the data loader and its workers persist across epochs.
 
 Validation (each epoch, at most ``val_max_samples`` samples): a separate split
 (``--val-split``) or a held-out fraction of the *scenes* of the training split
 (``--val-fraction``; frames of one scene are never on both sides).  Metrics from
-:mod:`rede.metrics`: ADD-S AUC, ADD(-S) AUC, ADD-S < 2 cm, ADD(-S) < 0.1 d, mean over objects.
+:mod:`rede.metrics`: ADD-S AUC, ADD(-S) AUC, ADD-S < 2 cm, ADD(-S) < 0.1 d, mean over objects,
+and the learning diagnostics: rotation median and 90th percentile of the non-symmetric
+objects, keypoint error and spread ratio, and the floor's ADD(-S) AUC (true centroid +
+random rotation on the same samples).
 
 Run folder ``RUN``: ``config.yaml`` (the full configuration), ``log.csv`` (one ``step`` row
 every ``log_every`` steps, one ``epoch`` row per epoch with the validation metrics),
