@@ -1,12 +1,10 @@
 # Training split of the shipped YCB model (rede datagen --config this.yaml --objects YCB --out DATA)
+# 1100 scenes x 8 views, 4-10 objects: about 55k object samples with visib_fract >= 0.1
+# (the network needs many distinct views of each object to learn its orientation).
 split: train
-scenes: 150
+scenes: 1100
 views: 8
-seed: 1000            # test split uses 2000: disjoint seeds
+seed: 1000            # test split uses 3000: disjoint seeds
 workers: 2
 scene:
-  physics:
-    solver_iterations: 50   # as the shipped model's data was settled (the default is now 20)
   objects_per_scene: [4, 10]
-render:
-  msaa: 4            # as the shipped model's data was rendered (the default is now 0: faster)
