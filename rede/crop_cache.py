@@ -26,6 +26,7 @@ and the crop settings, so a changed data set or setting builds a new cache.
 """
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import logging
@@ -70,8 +71,7 @@ def _take(image: np.ndarray, u: np.ndarray, v: np.ndarray, fill) -> np.ndarray:
     """image[v][:, u] for (side,) index vectors that may leave the image -> (side, side, ...)."""
     H, W = image.shape[:2]
     inside = (v[:, None] >= 0) & (v[:, None] < H) & (u[None] >= 0) & (u[None] < W)
-    out = image[np.clip(v, 0, H - 1)][:, np.clip(u, 0, W - 1)]
-    out = np.array(out, copy=True)
+    out = image[np.clip(v, 0, H - 1)][:, np.clip(u, 0, W - 1)]     # fancy indexing: a copy
     out[~inside] = fill
     return out
 
@@ -81,14 +81,9 @@ def crop_record(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, box: np.nd
     """The cache arrays of one object: rgb (H, W, 3) uint8, depth (H, W) metres, mask (H, W)
     bool, box (4,) -> (rgb (side, side, 3) uint8, depth (side, side) uint16, mask (side, side)
     bool)."""
-    import cv2
+    from rede.data import extract_roi, resize_colour
 
-    from rede.data import extract_roi
-
-    rgb_r = extract_roi(rgb, box)
-    n = int(box[2] - box[0])
-    interp = cv2.INTER_AREA if n > side else cv2.INTER_LINEAR
-    crop = cv2.resize(np.ascontiguousarray(rgb_r), (side, side), interpolation=interp)
+    crop = resize_colour(extract_roi(rgb, box), side)
     u, v = source_pixels(box, side)
     d = _take(np.asarray(depth, np.float32), u, v, 0.0)
     d = np.where(np.isfinite(d) & (d > 0), d, 0.0)
@@ -98,12 +93,16 @@ def crop_record(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, box: np.nd
 
 
 def cache_key(source, side: int, crop_scale: float, crop_margin: int) -> str:
-    """A hash of the samples' list (their refs and poses) and the crop settings."""
+    """A hash of the samples' list (their refs, and their poses where the source has them)
+    and the crop settings."""
     h = hashlib.sha256()
     h.update(json.dumps([VERSION, int(side), float(crop_scale), int(crop_margin),
                          str(getattr(source, "root", "")),
                          str(getattr(source, "split", ""))]).encode())
     h.update(np.ascontiguousarray(source.refs, np.int64).tobytes())
+    poses = getattr(source, "T_cam_model", None)       # BOPFrameSource has them
+    if poses is not None:
+        h.update(np.ascontiguousarray(poses, np.float64).tobytes())
     return h.hexdigest()[:16]
 
 
@@ -158,7 +157,8 @@ def _fill(args) -> int:
 def default_cache_root() -> Path:
     """``$REDE_CACHE_DIR/crops`` (default ``~/.cache/rede-sim/crops``), the project's cache."""
     base = os.environ.get("REDE_CACHE_DIR")
-    return (Path(base) if base else Path.home() / ".cache" / "rede-sim") / "crops"
+    # sim.objects.default_cache_dir says the same, but importing sim pulls in pybullet
+    return (Path(base).expanduser() if base else Path.home() / ".cache" / "rede-sim") / "crops"
 
 
 class CropCache:
@@ -195,8 +195,7 @@ class CropCache:
             rows = np.array([where[tuple(r[:3])] for r in np.asarray(refs).tolist()], np.int64)
         except KeyError as e:
             raise KeyError(f"sample {e.args[0]} is not in the crop cache {self.folder}") from None
-        out = CropCache.__new__(CropCache)
-        out.__dict__.update(self.__getstate__())
+        out = copy.copy(self)
         out.rows = rows
         return out
 

@@ -172,6 +172,13 @@ def normalize_rgb(rgb: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(x.transpose(2, 0, 1))
 
 
+def resize_colour(rgb_r: np.ndarray, S: int) -> np.ndarray:
+    """A square colour region (n, n, 3) uint8 resized to (S, S, 3): area averaging when it
+    shrinks, bilinear when it grows (the network's colour crop)."""
+    interp = cv2.INTER_AREA if rgb_r.shape[0] > S else cv2.INTER_LINEAR
+    return cv2.resize(np.ascontiguousarray(rgb_r), (S, S), interpolation=interp)
+
+
 def _sample_roi(rgb_r: np.ndarray, depth_r: np.ndarray, mask_r: np.ndarray, cfg: DataConfig,
                 rng: np.random.Generator, augment: AugmentConfig | None):
     """Occluders on a region, then ``cfg.num_points`` of its masked pixels with valid depth
@@ -223,8 +230,7 @@ def crop_and_sample(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: np.
     scale = S / side
     cu = np.minimum(((us + 0.5) * scale).astype(np.int64), S - 1)
     cv = np.minimum(((vs + 0.5) * scale).astype(np.int64), S - 1)
-    interp = cv2.INTER_AREA if side > S else cv2.INTER_LINEAR
-    crop = cv2.resize(np.ascontiguousarray(rgb_r), (S, S), interpolation=interp)
+    crop = resize_colour(rgb_r, S)
     if augment is not None:
         crop = augment_photometric(crop, rng, augment)
     depth_box = scale_box(box, DEPTH_ROI_SCALE)
@@ -265,8 +271,7 @@ def sample_cached_crop(crop, cfg: DataConfig, rng: np.random.Generator,
     if side != S:
         cu = np.minimum(((us + 0.5) * (S / side)).astype(np.int64), S - 1)
         cv = np.minimum(((vs + 0.5) * (S / side)).astype(np.int64), S - 1)
-        interp = cv2.INTER_AREA if side > S else cv2.INTER_LINEAR
-        rgb_r = cv2.resize(np.ascontiguousarray(rgb_r), (S, S), interpolation=interp)
+        rgb_r = resize_colour(rgb_r, S)
     else:
         cu, cv = us.astype(np.int64), vs.astype(np.int64)
     if augment is not None:

@@ -183,7 +183,8 @@ def rede_loss(offsets: Tensor, kp_targets: Tensor, R: Tensor | None, t: Tensor |
     offset, pose, trans, rot`` (the last three batch means; zero when no pose is given).
     """
     cfg = cfg or LossConfig()
-    if cfg.symmetric_offsets and offset_symmetries is not None:
+    if (cfg.symmetric_offsets and offset_symmetries is not None
+            and bool(offset_symmetries["mask"][:, 1:].any())):   # else: kp_targets as they are
         o = offset_symmetries
         off = symmetric_offset_loss(offsets, o["points"], o["keypoints"], R_gt, t_gt,
                                     o["transforms"], o["mask"], cfg.smooth_l1_beta)

@@ -308,24 +308,32 @@ def split_crop_cache(cfg: TrainConfig, data_root: Path, split: str, source, dist
     return (build_crop_cache(*args) if crops is None else crops).view(source.refs)
 
 
+def _stack_transforms(rows, device):
+    """Per-object lists of (4, 4) transforms, the identity first -> ((n_obj, S, 4, 4) float32
+    identity-padded, (n_obj, S) bool mask of the real rows); (None, None) when every list
+    holds the identity only."""
+    import numpy as np
+    import torch
+
+    S = max(len(r) for r in rows)
+    if S == 1:
+        return None, None
+    T = torch.eye(4).repeat(len(rows), S, 1, 1)
+    mask = torch.zeros(len(rows), S, dtype=torch.bool)
+    for k, ts in enumerate(rows):
+        T[k, :len(ts)] = torch.tensor(np.stack(ts), dtype=torch.float32)
+        mask[k, :len(ts)] = True
+    return T.to(device), mask.to(device)
+
+
 def symmetry_tables(objects, device):
     """Per head index: (n_obj, S, 4, 4) model -> model transforms (identity first, then the
     discrete symmetries, identity-padded) and (n_obj, S) bool mask; (None, None) when no
     object has a discrete symmetry."""
-    import torch
+    import numpy as np
 
-    syms = [objects[i].sym_discrete for i in objects.obj_ids]
-    S = 1 + max(len(s) for s in syms)
-    if S == 1:
-        return None, None
-    T = torch.eye(4).repeat(len(syms), S, 1, 1)
-    mask = torch.zeros(len(syms), S, dtype=torch.bool)
-    mask[:, 0] = True
-    for k, s in enumerate(syms):
-        if len(s):
-            T[k, 1:1 + len(s)] = torch.tensor(s.tolist(), dtype=torch.float32)
-            mask[k, 1:1 + len(s)] = True
-    return T.to(device), mask.to(device)
+    return _stack_transforms([[np.eye(4), *objects[i].sym_discrete] for i in objects.obj_ids],
+                             device)
 
 
 def offset_symmetry_tables(objects, device, continuous_steps: int = 36):
@@ -335,32 +343,23 @@ def offset_symmetry_tables(objects, device, continuous_steps: int = 36):
     ``360 / continuous_steps`` degree steps; with the (n_obj, S) bool mask of the real rows.
     (None, None) when no object is symmetric."""
     import numpy as np
+    import roma
     import torch
 
+    angles = torch.arange(1, continuous_steps, dtype=torch.float64) * (2 * np.pi / continuous_steps)
     rows = []
     for i in objects.obj_ids:
         o = objects[i]
-        ts = [np.eye(4)] + [np.asarray(s, np.float64) for s in o.sym_discrete]
+        ts = [np.eye(4), *o.sym_discrete]
         for axis, offset in o.sym_continuous:
-            a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+            a = torch.tensor(axis, dtype=torch.float64)
+            R = roma.rotvec_to_rotmat(angles[:, None] * (a / a.norm())).numpy()  # (S-1, 3, 3)
             c = np.asarray(offset, np.float64)
-            for k in range(1, continuous_steps):
-                th = 2 * np.pi * k / continuous_steps
-                A = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-                R = np.eye(3) + np.sin(th) * A + (1 - np.cos(th)) * A @ A
-                T = np.eye(4)
-                T[:3, :3], T[:3, 3] = R, c - R @ c
-                ts.append(T)
+            T = np.tile(np.eye(4), (len(R), 1, 1))
+            T[:, :3, :3], T[:, :3, 3] = R, c - R @ c
+            ts += list(T)
         rows.append(ts)
-    S = max(len(r) for r in rows)
-    if S == 1:
-        return None, None
-    T = torch.eye(4, dtype=torch.float32).repeat(len(rows), S, 1, 1)
-    mask = torch.zeros(len(rows), S, dtype=torch.bool)
-    for k, ts in enumerate(rows):
-        T[k, :len(ts)] = torch.tensor(np.stack(ts), dtype=torch.float32)
-        mask[k, :len(ts)] = True
-    return T.to(device), mask.to(device)
+    return _stack_transforms(rows, device)
 
 
 # --------------------------------------------------------------------------- logging
