@@ -21,8 +21,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from datagen import bop  # noqa: E402
 from rede.augment import AugmentConfig  # noqa: E402
+from rede.core import bop  # noqa: E402
 from rede.data import BOPPoseDataset, DataConfig, crop_and_sample  # noqa: E402
 from rede.masks import MaskNoiseConfig, degrade_mask  # noqa: E402
 

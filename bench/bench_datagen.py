@@ -65,7 +65,7 @@ def render_only_fps(cfg, chunks, plans) -> float:
 
 
 def main(argv=None) -> int:
-    from sim.logs import configure_logging
+    from rede.core.logs import configure_logging
     configure_logging()
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--objects", default=os.environ.get("REDE_YCB_DIR", "../shared/ycb"))

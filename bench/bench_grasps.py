@@ -32,10 +32,10 @@ def main(argv=None) -> int:
     p.add_argument("--png-dir", type=Path, help="also draw each grasp set here")
     a = p.parse_args(argv)
 
-    from sim.bullet import Bullet
     from sim.grasp.grasps import GraspConfig, build_grasp_set, draw_grasps
-    from sim.objects import load_mesh, load_objects, select_objects
     from sim.grasp.robot import PandaArm
+    from sim.scene.bullet import Bullet
+    from sim.scene.objects import load_mesh, load_objects, select_objects
 
     overrides = {k: v for k, v in (("max_simulated", a.max_simulated), ("trials", a.trials))
                  if v is not None}

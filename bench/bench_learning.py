@@ -44,7 +44,7 @@ def parse_value(text: str):
 
 def apply_sets(cfg, sets: list[str]):
     """``cfg`` with dotted ``key=value`` overrides (``loss.beta=0``) applied."""
-    from sim.config import from_dict, to_dict
+    from rede.core.config import from_dict, to_dict
 
     d = to_dict(cfg)
     for item in sets:
@@ -82,7 +82,7 @@ def score(ckpt: Path, data: Path, split: str, source, max_samples: int, label: s
 
 
 def main(argv=None) -> int:
-    from sim.logs import configure_logging
+    from rede.core.logs import configure_logging
     configure_logging()
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -110,9 +110,9 @@ def main(argv=None) -> int:
 
     import torch
 
+    from rede.core.config import build_config
     from rede.data import BOPFrameSource
     from rede.train import SceneSubset, TrainConfig, split_scenes, train
-    from sim.config import build_config
 
     torch.set_num_threads(a.threads)
     if a.sanity:

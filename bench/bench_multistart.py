@@ -17,7 +17,6 @@ import dataclasses
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 #: The multi-start search before the 30-degree axial starts (MultiStartConfig fields).

@@ -5,7 +5,7 @@
 Reports wall and CPU seconds (CPU time is the fairer figure on a shared machine) for
 building the procedural set in a fresh cache (target < 5 s), loading the YCB folder with a
 cold cache (hull soups converted to multi-part OBJ) and a warm one, loading each visual mesh
-once, and :func:`sim.symmetry.bop_symmetries` on each object flagged symmetric (target
+once, and :func:`sim.scene.symmetry.bop_symmetries` on each object flagged symmetric (target
 < 1 s each), with what it finds.
 """
 from __future__ import annotations
@@ -21,9 +21,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sim.objects import load_mesh, load_objects  # noqa: E402
-from sim.procedural import build_procedural_set  # noqa: E402
-from sim.symmetry import bop_symmetries  # noqa: E402
+from sim.scene.objects import load_mesh, load_objects  # noqa: E402
+from sim.scene.procedural import build_procedural_set  # noqa: E402
+from sim.scene.symmetry import bop_symmetries  # noqa: E402
 
 
 def timed(fn, *args, **kwargs):

@@ -25,8 +25,9 @@ NAMES = ["003_cracker_box", "004_sugar_box", "005_tomato_soup_can", "006_mustard
 
 def build_state(ycb: Path):
     import pybullet_data
-    from sim.render import load_trimesh
-    from sim.scene_state import SceneItem, SceneState
+
+    from sim.scene.render import load_trimesh
+    from sim.scene.scene_state import SceneItem, SceneState
     tray = Path(pybullet_data.getDataPath()) / "tray" / "tray_textured.obj"
     items = [SceneItem("support", tray, np.eye(4), scale=(0.5, 0.5, 0.5))]
     grid = [(x, y) for x in (-0.11, 0.0, 0.11) for y in (-0.11, 0.0, 0.11) if (x, y) != (0, 0)]
@@ -51,9 +52,9 @@ def main(argv=None) -> int:
     p.add_argument("--shading", default="fast", choices=["fast", "pbr"])
     a = p.parse_args(argv)
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    from sim.camera import CameraConfig, CameraIntrinsics, sample_camera_poses
-    from sim.noise import apply_depth_noise
-    from sim.render import Renderer, RenderConfig
+    from sim.scene.camera import CameraConfig, CameraIntrinsics, sample_camera_poses
+    from sim.scene.noise import apply_depth_noise
+    from sim.scene.render import RenderConfig, Renderer
 
     state = build_state(a.objects)
     rng = np.random.default_rng(0)

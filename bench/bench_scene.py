@@ -3,7 +3,7 @@
     python bench/bench_scene.py --objects ../shared/ycb --scenes 20 --per-scene 8 --support tray
 
 Per scene: a fresh DIRECT client, the drop, settling until at rest (redrawn when unstable),
-client closed: what ``datagen`` pays per scene (``sim.scene.generate_scene``). Collision
+client closed: what ``datagen`` pays per scene (``sim.scene.builder.generate_scene``). Collision
 hulls are computed (and cached on disk) before timing. Reports wall-clock and CPU seconds per
 scene; on a shared machine the CPU time is the one to read. Target (issue 3): <= 1.5 s per
 settled scene of 8 YCB objects in a tray.
@@ -20,7 +20,7 @@ import numpy as np
 
 
 def ycb_specs(folder: Path):
-    from sim.objects import ObjectSpec
+    from sim.scene.objects import ObjectSpec
     meta = json.loads((folder / "objects.json").read_text())
     return [ObjectSpec(name=k, obj_id=v["ycbv_obj_id"], mesh_path=folder / k / "google_16k" / "textured.obj",
                        collision_path=folder / k / "google_16k" / "textured_vhacd.stl", scale=1.0,
@@ -37,8 +37,8 @@ def main(argv=None) -> int:
     p.add_argument("--time-step", type=float, default=None)
     a = p.parse_args(argv)
 
-    from sim.bullet import Bullet, PhysicsConfig
-    from sim.scene import SceneConfig, generate_scene
+    from sim.scene.builder import SceneConfig, generate_scene
+    from sim.scene.bullet import Bullet, PhysicsConfig
 
     objects = ycb_specs(a.objects)
     physics = PhysicsConfig() if a.time_step is None else PhysicsConfig(time_step=a.time_step)

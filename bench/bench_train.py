@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def main(argv=None) -> int:
-    from sim.logs import configure_logging
+    from rede.core.logs import configure_logging
     configure_logging()
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -38,9 +38,9 @@ def main(argv=None) -> int:
 
     import torch
 
+    from rede.core.config import build_config
     from rede.crop_cache import build_crop_cache, default_cache_root
     from rede.train import TrainConfig, build_datasets, train
-    from sim.config import build_config
 
     torch.set_num_threads(a.threads)
     recipe = a.config or Path(__file__).resolve().parents[1] / "configs/ycb_sim/train.yaml"

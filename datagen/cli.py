@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from sim.config import add_config_arguments, build_config
+from rede.core.config import add_config_arguments, build_config
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -24,6 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def config_from_args(args) -> "DatagenConfig":
     import dataclasses
+
     from datagen.generate import DatagenConfig
 
     cfg = build_config(DatagenConfig, args, args.config, args.section)

@@ -14,15 +14,15 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen import bop
 from datagen.models import MODEL_FRAMES, model_transform
-from sim.bullet import Bullet, PhysicsConfig
-from sim.camera import CameraConfig, CameraIntrinsics, sample_camera_poses
-from sim.config import ConfigError
-from sim.noise import DepthNoiseConfig, apply_depth_noise
-from sim.objects import ObjectSpec
-from sim.render import RenderConfig
-from sim.scene import SceneConfig, build_scene, draw_object_count
+from rede.core import bop
+from rede.core.config import ConfigError
+from sim.scene.builder import SceneConfig, build_scene, draw_object_count
+from sim.scene.bullet import Bullet, PhysicsConfig
+from sim.scene.camera import CameraConfig, CameraIntrinsics, sample_camera_poses
+from sim.scene.noise import DepthNoiseConfig, apply_depth_noise
+from sim.scene.objects import ObjectSpec
+from sim.scene.render import RenderConfig
 
 #: Constraint-solver iterations when settling datagen scenes: 20 instead of the simulator's 50
 #: settles a pile in less than half the CPU time; the poses are whatever physics produced
@@ -117,13 +117,15 @@ def _renderer(intr: CameraIntrinsics, cfg: RenderConfig):
     """This process's renderer: meshes are loaded once per worker."""
     def make():
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-        from sim.render import Renderer  # imports pyrender: only inside the worker
+        from sim.scene.render import (
+            Renderer,  # imports pyrender: only inside the worker
+        )
         return Renderer(intr, cfg)
     return _held("renderer", repr((intr, cfg)), make)
 
 
 def _physics(cfg: PhysicsConfig) -> Bullet:
-    """This process's DIRECT client for ``cfg``.  :func:`~sim.scene.build_scene` resets it before
+    """This process's DIRECT client for ``cfg``.  :func:`~sim.scene.builder.build_scene` resets it before
     every drop, and a reset world settles bit-identically to a fresh one (tests/test_scene.py), so
     reusing it only saves the connection, the support's URDF parse and the hull files (~15 % of
     a scene's physics time)."""

@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from datagen import bop
+from rede.core import bop
 
 
 def _colour(obj_id: int) -> tuple[int, int, int]:
@@ -94,7 +94,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from sim.logs import progress_bar
+    from rede.core.logs import progress_bar
 
     out = args.out or args.root / "inspect" / args.split
     out.mkdir(parents=True, exist_ok=True)

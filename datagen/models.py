@@ -13,10 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen import bop
-from datagen.png import write_png
-from sim.errors import UserError
-from sim.objects import ObjectSpec
+from rede.core import bop
+from rede.core.errors import UserError
+from rede.core.png import write_png
+from sim.scene.objects import ObjectSpec
 
 MODEL_FRAMES = ("mesh", "ycbv")
 
@@ -36,8 +36,8 @@ def model_transform(spec: ObjectSpec, frame: str) -> np.ndarray:
 
 def write_models(root: Path, objects: list[ObjectSpec], frame: str = "mesh") -> dict[int, dict]:
     """Write ROOT/models/obj_%06d.ply (+ texture) and models_info.json; returns models_info."""
-    from sim.objects import load_mesh
-    from sim.symmetry import bop_symmetries
+    from sim.scene.objects import load_mesh
+    from sim.scene.symmetry import bop_symmetries
 
     out = Path(root) / "models"
     out.mkdir(parents=True, exist_ok=True)

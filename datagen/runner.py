@@ -23,14 +23,13 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
 
-
-from datagen import bop
-from sim.logs import progress_bar
 from datagen.generate import DatagenConfig, generate_scene_folder, scene_size
 from datagen.models import write_models
-from sim.config import to_dict
-from sim.errors import UserError
-from sim.objects import load_objects, select_objects
+from rede.core import bop
+from rede.core.config import to_dict
+from rede.core.errors import UserError
+from rede.core.logs import progress_bar
+from sim.scene.objects import load_objects, select_objects
 
 # Fields that may differ between a run and its --resume without changing the data.
 _RUN_ONLY = {"workers", "backend", "resume", "overwrite", "scenes", "first_scene"}
@@ -174,7 +173,7 @@ def _work(objects, cfg, scene_id, parallel: bool = False):  # top-level: pools p
 
 def run_datagen(cfg: DatagenConfig, progress: bool = True) -> dict:
     """Generate the missing scenes of ``cfg``; returns a summary with frames/s."""
-    from sim.system_check import check_egl
+    from sim.scene.system_check import check_egl
 
     check_egl()
     objects = resolve_objects(cfg)

@@ -56,7 +56,7 @@ def seed_run(run: Path, committed: Path) -> None:
 
 
 def main(argv=None) -> int:
-    from sim.logs import configure_logging
+    from rede.core.logs import configure_logging
     configure_logging()
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--objects", default=os.environ.get("REDE_YCB_DIR"), required="REDE_YCB_DIR" not in os.environ,

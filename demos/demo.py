@@ -42,7 +42,13 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:      # run as a script from a checkout without `pip install -e`
     sys.path.insert(0, str(REPO))
 
-from sim.config import ConfigError, add_config_arguments, from_dict, load_yaml, to_dict  # noqa: E402
+from rede.core.config import (  # noqa: E402
+    ConfigError,
+    add_config_arguments,
+    from_dict,
+    load_yaml,
+    to_dict,
+)
 from sim.grasp.grasps import GraspConfig  # noqa: E402
 
 SHIPPED_YCB_MODEL = REPO / "checkpoints" / "ycb_light" / "model.pt"
@@ -146,7 +152,7 @@ class Stages:
 
 @dataclass
 class ObjectChoice:
-    source: str         # what sim.objects.load_objects takes
+    source: str         # what sim.scene.objects.load_objects takes
     kind: str           # "ycb", "meshes" or "procedural"
     why: str
 
@@ -154,7 +160,8 @@ class ObjectChoice:
 def choose_objects(objects: str | None, environ=os.environ) -> ObjectChoice:
     """The object set: ``objects``, else ``$REDE_YCB_DIR``, else the fetch-ycb download
     (``<cache>/ycb``) when it holds models, else the procedural set."""
-    from sim.objects import ObjectSetError, default_cache_dir, is_ycb_layout
+    from rede.core.ycb import is_ycb_layout
+    from sim.scene.objects import ObjectSetError, default_cache_dir
 
     why = "--objects"
     if objects is None and environ.get("REDE_YCB_DIR"):
@@ -244,8 +251,8 @@ class _OutOfTime(Exception):
 
 def train_config(cfg: DemoConfig, device: str, epochs: int, steps: int, pose_start: int):
     """The small model's TrainConfig: the shipped model's recipe on smaller crops."""
+    from rede.core.config import build_config
     from rede.train import TrainConfig
-    from sim.config import build_config
 
     base = build_config(TrainConfig, None, TRAIN_RECIPE)
     return dataclasses.replace(
@@ -326,7 +333,7 @@ def train_small_model(cfg: DemoConfig, objects: ObjectChoice, model_dir: Path,
               "pose_loss_start_epoch": pose_start, "stopped_early": stopped,
               "final_loss": history[-1]["loss"] if history else None,
               "train_seconds": time.perf_counter() - t_start, "reused": False}
-    from datagen.bop import atomic_write_bytes
+    from rede.core.bop import atomic_write_bytes
     atomic_write_bytes(record_path, json.dumps(record, indent=1).encode())
     return model, record
 
@@ -340,8 +347,8 @@ def pose_overlays(ckpt: Path, root: Path, split: str, n: int, out_dir: Path,
     import cv2
     import numpy as np
 
-    from datagen import bop
     from rede.api import PoseEstimator
+    from rede.core import bop
     from rede.evaluate import evenly_spaced
     from rede.metrics import adds
     from rede.overlay import legend, pose_overlay
@@ -399,11 +406,17 @@ def grasp_episodes(cfg: DemoConfig, objects: ObjectChoice, names: list[str], ckp
     {"reports": {source: rede grasp's report}, "json", "plots", "gif"}; the first REDE
     episode is recorded as a GIF."""
     from sim.grasp.env import PickClutterConfig, PickClutterEnv
-    from sim.grasp.runner import (format_report, plot_adds, run_episode, summarize,
-                                  write_json, write_video)
     from sim.grasp.grasps import build_grasp_sets
-    from sim.objects import load_objects, select_objects
     from sim.grasp.pose_sources import make_pose_source
+    from sim.grasp.runner import (
+        format_report,
+        plot_adds,
+        run_episode,
+        summarize,
+        write_json,
+        write_video,
+    )
+    from sim.scene.objects import load_objects, select_objects
 
     specs = select_objects(load_objects(objects.source), names)
     build_grasp_sets(specs, cfg.grasp, progress=True)       # cached: the env loads them
@@ -563,7 +576,7 @@ def run_demo(cfg: DemoConfig, command: str = "", shipped: Path = SHIPPED_YCB_MOD
 
     from rede.evaluate import evaluate, write_json
     from rede.train import resolve_device
-    from sim.objects import load_objects
+    from sim.scene.objects import load_objects
 
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     if cfg.threads:
@@ -631,7 +644,7 @@ def run_demo(cfg: DemoConfig, command: str = "", shipped: Path = SHIPPED_YCB_MOD
 
     grasp_names = [names[i] for i in model_ids if i in names]
     if cfg.grasp_objects:
-        from sim.objects import select_objects
+        from sim.scene.objects import select_objects
         wanted = {s.name for s in select_objects(specs, cfg.grasp_objects)}
         grasp_names = [n for n in grasp_names if n in wanted]
         if not grasp_names:
@@ -673,7 +686,7 @@ def _relative(obj, base: Path):
 
 
 def main(argv=None) -> int:
-    from sim.logs import configure_logging
+    from rede.core.logs import configure_logging
     configure_logging()
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -684,7 +697,7 @@ def main(argv=None) -> int:
     add_config_arguments(p, DemoConfig)
     args = p.parse_args(argv)
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    from sim.errors import UserError
+    from rede.core.errors import UserError
     try:
         cfg = build_demo_config(args)
         run_demo(cfg, command="python demos/demo.py " + " ".join(

@@ -31,7 +31,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from sim.errors import UserError
+from rede.core.errors import UserError
 
 
 @dataclass(frozen=True)

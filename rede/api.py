@@ -48,15 +48,24 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from rede.checkpoint import CheckpointError, load_checkpoint, object_table_from_dict, \
-    refiner_from_state
+from rede.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    object_table_from_dict,
+    refiner_from_state,
+)
+from rede.core.config import ConfigError, from_dict
+from rede.core.errors import UserError
 from rede.data import DataConfig, crop_and_sample
-from rede.doe import INFERENCE_TEMPERATURE, METHODS, PoseEstimate, candidate_residuals, \
-    estimate_pose
+from rede.doe import (
+    INFERENCE_TEMPERATURE,
+    METHODS,
+    PoseEstimate,
+    candidate_residuals,
+    estimate_pose,
+)
 from rede.keypoints import ObjectTable
 from rede.network import NetworkConfig, REDENet
-from sim.config import ConfigError, from_dict
-from sim.errors import UserError
 
 #: Residual (metres) at which the score is 1/e (see the module docstring).
 SCORE_SCALE = 0.005

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from sim.config import ConfigError
+from rede.core.config import ConfigError
 
 _GRAY = np.array([0.299, 0.587, 0.114], np.float32)
 

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.atomic import atomic_write_bytes
-from sim.errors import UserError
+from rede.core.atomic import atomic_write_bytes
+from rede.core.errors import UserError
 
 HEADER = "scene_id,im_id,obj_id,score,R,t,time"
 _NAME = re.compile(r"^(?P<method>[A-Za-z0-9-]+)_(?P<dataset>[A-Za-z0-9]+)-(?P<split>[A-Za-z0-9]+)"

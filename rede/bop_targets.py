@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen import bop
+from rede.core import bop
 from rede.data import BOPFrameSource, DataError
 
 TARGETS_FILE = "test_targets_bop19.json"
@@ -28,7 +28,7 @@ TARGET_KEYS = ("scene_id", "im_id", "obj_id", "inst_count")
 def load_targets(path: Path) -> np.ndarray:
     """``test_targets_bop19.json`` -> (T, 4) int64 rows (scene_id, im_id, obj_id, inst_count).
 
-    Raises :class:`datagen.bop.BOPFormatError` naming the file when it is missing or an
+    Raises :class:`rede.core.bop.BOPFormatError` naming the file when it is missing or an
     entry is malformed.
     """
     path = Path(path)
@@ -52,7 +52,7 @@ class BOPTargetSource(BOPFrameSource):
     see the module docstring).  ``targets``: a targets file, or (T, 4) rows as
     :func:`load_targets` returns; ``obj_ids``: keep the targets of these objects only.
 
-    Raises :class:`datagen.bop.BOPFormatError` when a target names an image that the split
+    Raises :class:`rede.core.bop.BOPFormatError` when a target names an image that the split
     lacks, or more instances than the image holds.
     """
 

@@ -5,7 +5,7 @@ A checkpoint holds everything inference needs and everything training needs to r
 - ``model``: the network's ``state_dict``; ``network``: its resolved :class:`NetworkConfig`
   as a plain dict (so the architecture can be rebuilt without the training config);
 - ``optimizer``: the optimiser's ``state_dict`` (None for an inference-only file);
-- ``config``: the full stage configuration (``sim.config.to_dict`` of the training config);
+- ``config``: the full stage configuration (``rede.core.config.to_dict`` of the training config);
 - ``epoch`` (completed epochs), ``step`` (optimiser steps), ``history`` (per-epoch metrics);
 - ``objects``: the object table, per obj_id ``model_points (M, 3)``, ``keypoints (K, 3)``,
   ``sym_discrete (S, 4, 4)`` float32 tensors in metres (model frame), ``diameter`` float
@@ -24,15 +24,15 @@ temporary sibling and renamed, so a crash never leaves a half-written checkpoint
 from __future__ import annotations
 
 import os
-import uuid
 from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from rede.core.atomic import atomic_path
+from rede.core.errors import UserError
 from rede.keypoints import ObjectInfo, ObjectTable
-from sim.errors import UserError
 
 FORMAT = "rede-checkpoint"
 VERSION = 1
@@ -121,17 +121,10 @@ def save_checkpoint(path: str | Path, model: torch.nn.Module,
             "model": {k: v.detach().cpu() for k, v in refiner.state_dict().items()},
             "config": _plain(dataclasses.asdict(refiner.cfg))},
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(state, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        torch.save(state, f)
+        f.flush()
+        os.fsync(f.fileno())
     return path
 
 
@@ -177,7 +170,7 @@ def refiner_from_state(state: Mapping, path: str | Path = "checkpoint"):
     """The :class:`rede.refiner.PoseRefiner` of a loaded checkpoint (eval mode), or None
     when it has none; :class:`CheckpointError` (naming ``path``) when it does not match
     this code."""
-    from sim.config import ConfigError, from_dict
+    from rede.core.config import ConfigError, from_dict
     from rede.refiner import PoseRefiner, RefinerConfig, RefinerError
 
     ref = state.get("refiner")

@@ -11,7 +11,7 @@ import argparse
 import importlib
 import sys
 
-from sim.errors import UserError
+from rede.core.errors import UserError
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -49,7 +49,7 @@ INPUT_ERRORS = (FileNotFoundError, FileExistsError, IsADirectoryError, NotADirec
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sim.logs import configure_logging
+    from rede.core.logs import configure_logging
     parser = build_parser()
     args = parser.parse_args(argv)
     verbosity = -1 if args.log_quiet else int(args.log_verbose)

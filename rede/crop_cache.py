@@ -157,7 +157,7 @@ def _fill(args) -> int:
 def default_cache_root() -> Path:
     """``$REDE_CACHE_DIR/crops`` (default ``~/.cache/rede-sim/crops``), the project's cache."""
     base = os.environ.get("REDE_CACHE_DIR")
-    # sim.objects.default_cache_dir says the same, but importing sim pulls in pybullet
+    # sim.scene.objects.default_cache_dir says the same, but importing sim pulls in pybullet
     return (Path(base).expanduser() if base else Path.home() / ".cache" / "rede-sim") / "crops"
 
 
@@ -217,7 +217,7 @@ def build_crop_cache(source, cache_root: Path, side: int, crop_scale: float = 1.
     """The :class:`CropCache` of ``source`` (a frame source with ``refs``, e.g.
     :class:`rede.data.BOPFrameSource`) under ``cache_root``, built once (each frame decoded
     once, ``workers`` processes) and reused while the samples and settings are the same."""
-    from sim.logs import progress_bar
+    from rede.core.logs import progress_bar
 
     key = cache_key(source, side, crop_scale, crop_margin)
     folder = Path(cache_root) / f"crops_{side}_{key}"

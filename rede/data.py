@@ -36,13 +36,19 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from datagen import bop
-from rede.augment import (AugmentConfig, add_depth_noise, augment_photometric, augment_roi,
-                          valid_depth)
+from rede.augment import (
+    AugmentConfig,
+    add_depth_noise,
+    augment_photometric,
+    augment_roi,
+    valid_depth,
+)
+from rede.core import bop
+from rede.core.config import ConfigError
+from rede.core.errors import UserError
+from rede.core.transforms import backproject_pixels
 from rede.keypoints import ObjectTable, load_object_table
 from rede.masks import MaskNoiseConfig, degrade_mask
-from sim.config import ConfigError
-from sim.errors import UserError
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
@@ -83,7 +89,7 @@ class DataConfig:
     verify_points: int = field(default=0, metadata={
         "help": "also sample this many mask points with full-resolution colours "
                 "(verify_points / verify_colours: rede.multistart's verification); 0: none"})
-    # typing.Optional, not "| None": sim.config's CLI helper only recognises typing.Union
+    # typing.Optional, not "| None": rede.core.config's CLI helper only recognises typing.Union
     obj_ids: Optional[tuple[int, ...]] = field(default=None, metadata={
         "help": "use only these object ids (default: all models)"})
 
@@ -157,15 +163,6 @@ def sample_indices(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
     return np.concatenate([rng.permutation(n), rng.integers(0, n, k - n)])
 
 
-def backproject(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pixels (N,) ``u`` (column), ``v`` (row), depth ``z`` (N,) metres -> (N, 3) camera points.
-
-    Pixel centres sit at integer coordinates (OpenCV / BOP convention).
-    """
-    uv1 = np.stack([u, v, np.ones_like(u)], 1).astype(np.float64)
-    return (uv1 @ np.linalg.inv(np.asarray(K, np.float64)).T) * np.asarray(z, np.float64)[:, None]
-
-
 def normalize_rgb(rgb: np.ndarray) -> np.ndarray:
     """(S, S, 3) uint8 -> (3, S, S) float32, ImageNet mean/std normalised."""
     x = (rgb.astype(np.float32) * np.float32(1 / 255.0) - IMAGENET_MEAN) / IMAGENET_STD
@@ -225,7 +222,7 @@ def crop_and_sample(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: np.
         return None
     rgb_r, depth_r, us_all, vs_all, us, vs, z = roi
     n_valid = len(us_all)
-    points = backproject(us + box[0], vs + box[1], z, K).astype(np.float32)
+    points = backproject_pixels(us + box[0], vs + box[1], z, K).astype(np.float32)
     side, S = int(box[2] - box[0]), int(cfg.crop_size)
     scale = S / side
     cu = np.minimum(((us + 0.5) * scale).astype(np.int64), S - 1)
@@ -242,7 +239,7 @@ def crop_and_sample(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: np.
     if cfg.verify_points > 0:
         sel = sample_indices(n_valid, cfg.verify_points, rng)
         vu, vv = us_all[sel], vs_all[sel]
-        out["verify_points"] = backproject(vu + box[0], vv + box[1], depth_r[vv, vu],
+        out["verify_points"] = backproject_pixels(vu + box[0], vv + box[1], depth_r[vv, vu],
                                            K).astype(np.float32)
         out["verify_colours"] = np.ascontiguousarray(rgb_r[vv, vu, :3], np.uint8)
     return out
@@ -267,7 +264,7 @@ def sample_cached_crop(crop, cfg: DataConfig, rng: np.random.Generator,
     n_valid = len(us_all)
     side, S = rgb_r.shape[0], int(cfg.crop_size)
     pu, pv = source_pixels(crop.box, side)
-    points = backproject(pu[us], pv[vs], z, crop.K).astype(np.float32)
+    points = backproject_pixels(pu[us], pv[vs], z, crop.K).astype(np.float32)
     if side != S:
         cu = np.minimum(((us + 0.5) * (S / side)).astype(np.int64), S - 1)
         cv = np.minimum(((vs + 0.5) * (S / side)).astype(np.int64), S - 1)

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import torch
 from torch.utils.data import DistributedSampler
 
-from sim.errors import UserError
+from rede.core.errors import UserError
 
 BACKENDS = ("auto", "gloo", "nccl")
 ENV_VARS = ("RANK", "WORLD_SIZE", "LOCAL_RANK")

@@ -30,9 +30,14 @@ import roma
 import torch
 from torch import Tensor
 
-from rede.geometry import CHUNK_ELEMENTS, inverse_transform_points, nearest_neighbors, \
-    safe_norm, transform_points
-from sim.errors import UserError
+from rede.core.errors import UserError
+from rede.geometry import (
+    CHUNK_ELEMENTS,
+    inverse_transform_points,
+    nearest_neighbors,
+    safe_norm,
+    transform_points,
+)
 
 #: Default softmax temperature of the pose weights, in metres (see :func:`pose_weights`): the
 #: training loss's, where the weights must stay smooth enough to pass gradients.

@@ -51,7 +51,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.errors import UserError
+from rede.core.errors import UserError
 
 #: Per-sample arrays of a run, in this order in the JSON report.
 SAMPLE_KEYS = ("index", "scene_id", "im_id", "gt_id", "obj_id", "valid", "add", "adds",
@@ -157,8 +157,8 @@ def run_estimator(estimator, dataset, indices=None, batch_size: int = 16, num_wo
     """
     import torch
     from torch.utils.data import DataLoader
-    from sim.logs import progress_bar
 
+    from rede.core.logs import progress_bar
     from rede.data import worker_init_fn
 
     items = EvalItems(dataset, indices)
@@ -262,7 +262,7 @@ def evenly_spaced(n: int, k: int | None) -> np.ndarray:
 def visib_fractions(root: Path, split: str, scene_id, im_id, gt_id) -> np.ndarray:
     """``visib_fract`` of each (scene_id, im_id, gt_id) from scene_gt_info.json -> (S,) float64
     (NaN where the scene has no scene_gt_info.json)."""
-    from datagen import bop
+    from rede.core import bop
 
     out = np.full(len(scene_id), np.nan)
     cache: dict[int, dict] = {}
@@ -289,7 +289,7 @@ def eval_source(pe, data_root: Path, split: str | None, data_format: str = "bop"
 
     The source holds the checkpoint's objects only; see the module docstring for the formats.
     """
-    from datagen import bop
+    from rede.core import bop
     from rede.data import BOPFrameSource, DataError
 
     cfg = pe.data_cfg
@@ -367,10 +367,10 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
     """
     import dataclasses
 
+    from rede import plots
     from rede.api import PoseEstimator
     from rede.data import PoseDataset
     from rede.metrics import format_rotation_table, format_table
-    from rede import plots
 
     data_root = Path(data_root)
     settings = {"doe_keypoints": bool(doe_keypoints), "seed": int(seed),
@@ -491,7 +491,7 @@ def write_plots(samples: dict, occ_curves: dict, out_dir: str | Path) -> list[Pa
 
 def write_json(path: str | Path, report: dict) -> Path:
     """Strict JSON (NaN / inf as null), written atomically."""
-    from datagen.bop import atomic_write_bytes
+    from rede.core.bop import atomic_write_bytes
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -576,8 +576,8 @@ def multi_start_options(args) -> dict | None:
     path = getattr(args, "multi_start_config", None)
     if path is None:
         return None
+    from rede.core.config import from_dict, load_yaml
     from rede.multistart import MultiStartConfig
-    from sim.config import from_dict, load_yaml
 
     if not (args.multi_start or args.ablation):
         raise UserError("--multi-start-config needs --multi-start (or --ablation)")

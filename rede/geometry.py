@@ -5,6 +5,10 @@ model point ``m`` to ``R m + t``; everything works for float32/float64 on CPU an
 """
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+
+import numpy as np
 import torch
 from scipy.spatial import cKDTree
 from torch import Tensor
@@ -37,20 +41,81 @@ def safe_norm(x: Tensor, dim: int = -1) -> Tensor:
     return torch.where(pos, torch.where(pos, sq, torch.ones_like(sq)).sqrt(), torch.zeros_like(sq))
 
 
+class NeighbourIndex:
+    """The nearest-neighbour index of the project: one fixed reference cloud per batch row,
+    queried many times (DOE residuals, ICP iterations, normals, the multi-start search).
+
+    ``refs``: a (B, P, D) tensor, or a sequence of B arrays / tensors (P_b, D) of different
+    sizes (``"kdtree"`` only); any dimension D (3 for points, 6 for points with colour).
+    ``backend``: ``"kdtree"`` one ``scipy.spatial.cKDTree`` per row, O(M log P) per query
+    row, ~20x faster than brute force on CPU for P ~ 1000-2000; ``"cdist"`` brute force with
+    ``torch.cdist`` in chunks of at most ``chunk_elements`` distances, the choice on GPUs;
+    ``"auto"``: kdtree for CPU (and ragged) references, cdist otherwise. No autograd: the
+    index is piecewise constant; callers recompute distances they differentiate.
+    """
+
+    def __init__(self, refs: Tensor | Sequence, backend: str = "auto",
+                 chunk_elements: int = CHUNK_ELEMENTS):
+        ragged = not isinstance(refs, Tensor)
+        if backend == "auto":
+            backend = "kdtree" if ragged or refs.device.type == "cpu" else "cdist"
+        if backend not in ("kdtree", "cdist"):
+            raise ValueError(f"unknown nearest-neighbour backend {backend!r}: "
+                             "choose auto, kdtree or cdist")
+        if ragged and backend == "cdist":
+            raise ValueError("the cdist backend needs one (B, P, D) tensor of references")
+        self.backend, self.chunk_elements = backend, int(chunk_elements)
+        if backend == "cdist":
+            self.refs = refs.detach()
+            self.sizes = [refs.shape[1]] * refs.shape[0]
+        else:
+            rows = refs.detach().cpu().double().numpy() if not ragged else \
+                [r.detach().cpu().double().numpy() if isinstance(r, Tensor) else np.asarray(r, np.float64)
+                 for r in refs]
+            self.trees = [cKDTree(r) for r in rows]
+            self.sizes = [len(r) for r in rows]
+
+    def data(self, row: int) -> np.ndarray:
+        """The reference points (P, D) of one row, float64 (kdtree backend)."""
+        return self.trees[row].data
+
+    def query(self, queries: Tensor, k: int = 1, rows: Tensor | Sequence[int] | None = None,
+              bound: float = math.inf) -> tuple[Tensor, Tensor]:
+        """queries (b, M, D) for the reference rows ``rows`` (b,) (None: all B)
+        -> (dist (b, M), index (b, M) int64), with a trailing (k,) axis when ``k > 1``;
+        beyond ``bound`` the distance is inf and the index a valid one (clipped)."""
+        q = queries.detach()
+        sel = list(range(len(self.sizes))) if rows is None else [int(i) for i in
+                                                                  (rows.tolist() if isinstance(rows, Tensor) else rows)]
+        if self.backend == "kdtree":
+            qn = q.cpu().double().numpy()
+            res = [self.trees[r].query(qb, k=k, distance_upper_bound=bound) for r, qb in zip(sel, qn)]
+            d = torch.from_numpy(np.stack([x[0] for x in res])).to(q.device, q.dtype)
+            i = np.stack([np.minimum(x[1], self.sizes[r] - 1) for r, x in zip(sel, res)])
+            return d, torch.from_numpy(i).to(q.device, torch.long)
+        refs = self.refs if rows is None else self.refs[sel]
+        B, M = q.shape[:2]
+        if M == 0:
+            shape = (B, 0) if k == 1 else (B, 0, k)
+            return q.new_zeros(shape), torch.zeros(shape, dtype=torch.long, device=q.device)
+        step = max(1, self.chunk_elements // max(1, B * refs.shape[1]))
+        parts = [torch.cdist(q[:, i:i + step], refs).topk(k, dim=-1, largest=False)
+                 for i in range(0, M, step)]
+        d, i = torch.cat([p.values for p in parts], 1), torch.cat([p.indices for p in parts], 1)
+        if k == 1:
+            d, i = d.squeeze(-1), i.squeeze(-1)
+        return torch.where(d <= bound, d, torch.full_like(d, math.inf)), i
+
+
 def nearest_neighbors(queries: Tensor, refs: Tensor, chunk_elements: int = CHUNK_ELEMENTS,
                       backend: str = "auto") -> tuple[Tensor, Tensor]:
     """Distance from every query to its nearest reference point, and that point's index.
 
     queries (B, Q, 3), refs (B, P, 3) -> (dist (B, Q), index (B, Q) int64).
 
-    The nearest index is found without autograd by ``backend``:
-
-    - ``"cdist"``: brute force, O(B Q P) distance evaluations with ``torch.cdist``
-      (matrix-product mode) over chunks of queries, at most ``chunk_elements`` distances per
-      chunk (memory ~ 4 bytes each in float32); the choice on GPUs;
-    - ``"kdtree"``: one ``scipy.spatial.cKDTree`` per batch element, O(Q log P) per element;
-      ~20x faster than brute force on CPU for P ~ 1000-2000 (CPU tensors only);
-    - ``"auto"``: ``"kdtree"`` for CPU tensors, ``"cdist"`` otherwise.
+    The nearest index is found without autograd by a one-off :class:`NeighbourIndex` of
+    ``backend`` (``"cdist"``, ``"kdtree"`` or ``"auto"``; ``chunk_elements``: the brute-force
+    chunk budget).
 
     The returned distance is then recomputed exactly from the chosen pair, so it is accurate
     to the dtype's precision and differentiable w.r.t. both ``queries`` and ``refs`` (the
@@ -67,17 +132,9 @@ def nearest_neighbors(queries: Tensor, refs: Tensor, chunk_elements: int = CHUNK
         raise ValueError("nearest_neighbors: no reference points")
     if backend == "auto":
         backend = "kdtree" if queries.device.type == "cpu" else "cdist"
-    with torch.no_grad():
-        q, r = queries.detach(), refs.detach()
-        if Q == 0:
-            index = torch.zeros(B, 0, dtype=torch.long, device=queries.device)
-        elif backend == "kdtree":
-            qn, rn = q.cpu().double().numpy(), r.cpu().double().numpy()
-            index = torch.stack([torch.from_numpy(cKDTree(rn[b]).query(qn[b])[1])
-                                 for b in range(B)]).to(device=queries.device, dtype=torch.long)
-        else:
-            rows = max(1, int(chunk_elements) // max(1, B * P))
-            index = torch.cat([torch.cdist(q[:, i:i + rows], r).argmin(-1)
-                               for i in range(0, Q, rows)], dim=1)
+    if Q == 0:
+        index = torch.zeros(B, 0, dtype=torch.long, device=queries.device)
+    else:
+        _, index = NeighbourIndex(refs, backend, chunk_elements).query(queries)
     nearest = refs.gather(1, index.view(B, Q, 1).expand(B, Q, 3))
     return safe_norm(queries - nearest), index

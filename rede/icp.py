@@ -36,14 +36,12 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import roma
 import torch
-from scipy.spatial import cKDTree
 from torch import Tensor
 
 from rede.doe import kabsch
-from rede.geometry import inverse_transform_points, safe_norm, transform_points
+from rede.geometry import NeighbourIndex, inverse_transform_points, safe_norm, transform_points
 
 #: Rotation changes count as the displacement of a point this far (metres) from the origin
 #: in the convergence test.
@@ -58,37 +56,6 @@ MAX_EXTRAPOLATION = 8.0
 
 class ICPError(ValueError):
     """Invalid ICP options or inputs (the message names the value)."""
-
-
-class _ModelIndex:
-    """Nearest model point of query points, one fixed model cloud per batch element."""
-
-    def __init__(self, model_points: Tensor, backend: str):
-        if backend == "auto":
-            backend = "kdtree" if model_points.device.type == "cpu" else "cdist"
-        if backend not in ("kdtree", "cdist"):
-            raise ICPError(f"icp: unknown backend {backend!r}; choose auto, kdtree or cdist")
-        self.backend, self.model = backend, model_points.detach()
-        if backend == "kdtree":
-            pts = self.model.cpu().double().numpy()
-            self.trees = [cKDTree(p) for p in pts]
-
-    def query(self, queries: Tensor, bound: float,
-              rows: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """queries (b, M, 3) for the batch elements ``rows`` (b,) (None: all B)
-        -> (dist (b, M), index (b, M)); dist inf beyond ``bound``."""
-        q = queries.detach()
-        if self.backend == "kdtree":
-            qn = q.cpu().double().numpy()
-            trees = self.trees if rows is None else [self.trees[i] for i in rows.tolist()]
-            res = [tree.query(qb, distance_upper_bound=bound) for tree, qb in zip(trees, qn)]
-            d = torch.from_numpy(np.stack([r[0] for r in res])).to(q.device, q.dtype)
-            n = self.model.shape[1]
-            i = torch.from_numpy(np.minimum(np.stack([r[1] for r in res]), n - 1)).to(q.device)
-            return d, i
-        model = self.model if rows is None else self.model[rows]
-        d, i = torch.cdist(q, model).min(-1)
-        return torch.where(d <= bound, d, torch.full_like(d, math.inf)), i
 
 
 def _trimmed(d: Tensor, threshold: float, trim: float) -> Tensor:
@@ -232,7 +199,9 @@ def icp(R: Tensor, t: Tensor, model_points: Tensor, scene_points: Tensor,
     model, scene = model_points.to(dtype), scene_points.to(dtype)
     normals = None if normals is None else normals.to(dtype)
     accelerate = accelerate and normals is None
-    index = _ModelIndex(model, backend)
+    if backend not in ("auto", "kdtree", "cdist"):
+        raise ICPError(f"icp: unknown backend {backend!r}; choose auto, kdtree or cdist")
+    index = NeighbourIndex(model, backend)
     M = scene.shape[1]
     centroid = model.mean(1)                                                 # (B, 3)
     radius = (model - centroid.unsqueeze(1)).square().sum(-1).mean(-1).sqrt()   # (B,)
@@ -275,11 +244,11 @@ def icp(R: Tensor, t: Tensor, model_points: Tensor, scene_points: Tensor,
         active = ~converged                                  # converged objects are frozen
         object_iterations += active
         if bool(active.all()):
-            d, idx = index.query(inverse_transform_points(R, t, S), threshold)
+            d, idx = index.query(inverse_transform_points(R, t, S), bound=threshold)
         else:
             rows = active.nonzero().squeeze(1)
             d_a, idx_a = index.query(inverse_transform_points(R[rows], t[rows], S[rows]),
-                                     threshold, rows)
+                                     rows=rows, bound=threshold)
             d = torch.full((B, n_pts), math.inf, dtype=dtype, device=dev).index_put((rows,), d_a)
             idx = torch.zeros(B, n_pts, dtype=torch.long, device=dev).index_put((rows,), idx_a)
         if bool(jumped.any()):
@@ -290,7 +259,7 @@ def icp(R: Tensor, t: Tensor, model_points: Tensor, scene_points: Tensor,
                 R, t = torch.where(undo.view(B, 1, 1), R_plain, R), \
                     torch.where(undo.view(B, 1), t_plain, t)
                 d_u, idx_u = index.query(inverse_transform_points(R[rows], t[rows], S[rows]),
-                                         threshold, rows)
+                                         rows=rows, bound=threshold)
                 d, idx = d.index_put((rows,), d_u), idx.index_put((rows,), idx_u)
                 has_prev = has_prev & ~undo
         inl = _trimmed(d, threshold, trim)
@@ -374,8 +343,9 @@ def estimate_normals(points: Tensor, k: int = 10, viewpoint: Tensor | None = Non
     """Unit normals of a point cloud by PCA over the ``k`` nearest neighbours of each point.
 
     points (B, M, 3) -> (B, M, 3), oriented towards ``viewpoint`` (3,) or (B, 3) (default:
-    the camera origin), i.e. ``n . (viewpoint - p) >= 0``.  Neighbours by cKDTree on CPU,
-    ``torch.cdist`` otherwise; the normal is the covariance's least eigenvector
+    the camera origin), i.e. ``n . (viewpoint - p) >= 0``.  Neighbours by
+    :class:`rede.geometry.NeighbourIndex` (cKDTree on CPU, ``torch.cdist`` otherwise); the
+    normal is the covariance's least eigenvector
     (:func:`plane_normals`).  A degenerate neighbourhood (collinear or coincident points)
     gets the unit vector towards the viewpoint.
     """
@@ -384,12 +354,7 @@ def estimate_normals(points: Tensor, k: int = 10, viewpoint: Tensor | None = Non
         return points.detach().clone()
     k = max(1, min(k, M))
     p = points.detach()
-    if p.device.type == "cpu":
-        pn = p.double().numpy()
-        nn_idx = torch.from_numpy(np.stack([cKDTree(x).query(x, k)[1] for x in pn])
-                                  .reshape(B, M, k))
-    else:
-        nn_idx = torch.cdist(p, p).topk(k, dim=-1, largest=False).indices
+    nn_idx = NeighbourIndex(p).query(p, k=k)[1].reshape(B, M, k)
     nb = p.gather(1, nn_idx.to(p.device).reshape(B, M * k, 1).expand(B, M * k, 3))
     nb = nb.view(B, M, k, 3)
     nb = nb - nb.mean(-2, keepdim=True)

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen import bop
+from rede.core import bop
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +77,7 @@ def sample_model_points(model, n: int, seed: int = 0, *, faces: np.ndarray | Non
                         scale: float | None = None, return_faces: bool = False):
     """``n`` area-uniform samples of a mesh surface -> (n, 3) float64.
 
-    ``model``: a :func:`datagen.bop.load_ply` dict (BOP models are in mm: ``scale``
+    ``model``: a :func:`rede.core.bop.load_ply` dict (BOP models are in mm: ``scale``
     defaults to 0.001, so the result is in metres), a ``trimesh.Trimesh``, or vertices
     (V, 3) with ``faces`` (F, 3) (``scale`` defaults to 1 for both).  A model without faces
     (a point cloud) is sampled from its vertices.  Deterministic given ``seed``.
@@ -112,7 +112,7 @@ def sample_model_points(model, n: int, seed: int = 0, *, faces: np.ndarray | Non
 
 def texture_colours_at(model: dict, texture: np.ndarray, points: np.ndarray,
                       face_index: np.ndarray) -> np.ndarray | None:
-    """Texture colours of surface samples of a :func:`datagen.bop.load_ply` model (mm):
+    """Texture colours of surface samples of a :func:`rede.core.bop.load_ply` model (mm):
     points (P, 3) metres on faces ``face_index`` (P,), texture (H, W, 3) uint8 RGB ->
     (P, 3) uint8 (the texel at each point's interpolated UV, OBJ convention: v up), or None
     without UVs or faces."""
@@ -199,7 +199,7 @@ def _symmetries(entry: dict) -> tuple[np.ndarray, tuple]:
 
 
 def vertex_colours_at(model: dict, points: np.ndarray) -> np.ndarray | None:
-    """Colours of a :func:`datagen.bop.load_ply` model (mm) at surface points (P, 3) metres:
+    """Colours of a :func:`rede.core.bop.load_ply` model (mm) at surface points (P, 3) metres:
     the nearest vertex's -> (P, 3) uint8, or None when the model has no vertex colours."""
     from scipy.spatial import cKDTree
 
@@ -297,7 +297,7 @@ def load_object_table(root: Path, obj_ids=None, n_model_points: int = 500, n_fps
                       seed: int = 0) -> ObjectTable:
     """The :class:`ObjectTable` of data set ``root`` (all of ``models_info.json``, or ``obj_ids``).
 
-    Raises :class:`datagen.bop.BOPFormatError` naming the file when a model or its
+    Raises :class:`rede.core.bop.BOPFormatError` naming the file when a model or its
     ``models_info`` entry is missing.
     """
     root = Path(root)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from sim.config import ConfigError
+from rede.core.config import ConfigError
 
 
 @dataclass

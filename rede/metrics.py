@@ -28,7 +28,6 @@ import torch
 
 from rede.geometry import nearest_neighbors, transform_points
 
-
 # --------------------------------------------------------------------------------------------
 # per-sample distances
 # --------------------------------------------------------------------------------------------
@@ -72,8 +71,9 @@ def add(R, t, R_gt, t_gt, points):
 def adds(R, t, R_gt, t_gt, points):
     """ADD-S: mean over the GT-placed points of the distance to the nearest estimated point.
 
-    Same shapes as :func:`add` -> (B,) metres.  Brute-force nearest neighbours
-    (:func:`rede.geometry.nearest_neighbors`, chunked ``torch.cdist``), exact distances.
+    Same shapes as :func:`add` -> (B,) metres.  Nearest neighbours by
+    :func:`rede.geometry.nearest_neighbors` (cKDTree on CPU, chunked ``torch.cdist`` on GPU),
+    exact distances.
     """
     R, t, R_gt, t_gt, pts, as_numpy, batched = _batch_pose(R, t, R_gt, t_gt, points)
     d, _ = nearest_neighbors(transform_points(R_gt, t_gt, pts), transform_points(R, t, pts))

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.errors import UserError
+from rede.core.errors import UserError
 
 SCENE_STRIDE = 1_000_000
 
@@ -40,7 +40,7 @@ def parse_data_sets(items, split: str) -> list[tuple[Path, str]]:
 def check_models(parts: list[tuple[Path, str]]) -> None:
     """UserError naming the data set whose objects the first one's models do not cover, or
     whose model of an object differs (diameter more than 1 % off)."""
-    from datagen import bop
+    from rede.core import bop
     first = bop.load_models_info(parts[0][0])
     for root, _ in parts[1:]:
         info = bop.load_models_info(root)

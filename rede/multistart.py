@@ -53,13 +53,12 @@ import numpy as np
 import roma
 import torch
 import torch.nn.functional as F
-from scipy.spatial import cKDTree
 from torch import Tensor
 
+from rede.core.config import ConfigError
 from rede.doe import kabsch
-from rede.geometry import inverse_transform_points, transform_points
+from rede.geometry import NeighbourIndex, inverse_transform_points, transform_points
 from rede.icp import icp
-from sim.config import ConfigError
 
 
 @dataclass
@@ -281,17 +280,30 @@ def free_space_violation(X: Tensor, depth: Tensor, K: Tensor, box: Tensor,
 
 
 class SurfaceIndex:
-    """Nearest dense surface sample (and its colour) of each object, one cKDTree per object.
+    """Nearest dense surface sample (and its colour) of each object: one
+    :class:`rede.geometry.NeighbourIndex` row per object, on the points and (built when first
+    asked for) on the points joined with their weighted colour features.
 
     ``surfaces``: {obj_id: (points (D, 3) metres, colours (D, 3) uint8 or None)}.
     """
 
     def __init__(self, surfaces: dict):
-        self.trees, self.colours, self._coloured = {}, {}, {}
-        for obj_id, (pts, cols) in surfaces.items():
-            self.trees[int(obj_id)] = cKDTree(np.asarray(pts, np.float64))
+        self.colours, self._coloured = {}, {}
+        self._row = {int(obj_id): r for r, obj_id in enumerate(surfaces)}
+        self.index = NeighbourIndex([np.asarray(pts, np.float64) for pts, _ in surfaces.values()])
+        for obj_id, (_, cols) in surfaces.items():
             self.colours[int(obj_id)] = None if cols is None else \
                 np.asarray(cols, np.float32) / 255.0
+
+    def _nearest(self, obj_id: int, q: np.ndarray, coloured: NeighbourIndex | None = None) -> np.ndarray:
+        """Index of the nearest surface sample of each query row (M, D) (D = 3, or 3 + F
+        in the coloured index)."""
+        index, row = (self.index, self._row[obj_id]) if coloured is None else (coloured, 0)
+        return index.query(torch.from_numpy(q)[None], rows=[row])[1][0].numpy()
+
+    def points(self, obj_id: int) -> np.ndarray:
+        """The dense surface samples (D, 3) of an object, metres, float64."""
+        return self.index.data(self._row[obj_id])
 
     def query_coloured(self, obj_ids, points: Tensor, features: Tensor, weight: float
                        ) -> tuple[Tensor, Tensor]:
@@ -305,11 +317,9 @@ class SurfaceIndex:
         for b, obj_id in enumerate(int(i) for i in obj_ids):
             tree = self._coloured_tree(obj_id, weight)
             q = pts[b].reshape(-1, 3)
-            if tree is None:
-                _, i = self.trees[obj_id].query(q)
-            else:
-                _, i = tree.query(np.concatenate([q, feat[b].reshape(len(q), -1)], 1))
-            m = self.trees[obj_id].data[i]
+            i = self._nearest(obj_id, q) if tree is None else \
+                self._nearest(obj_id, np.concatenate([q, feat[b].reshape(len(q), -1)], 1), tree)
+            m = self.points(obj_id)[i]
             out.append(m.reshape(pts.shape[1:]))
             ds.append(np.linalg.norm(m - q, axis=1).reshape(pts.shape[1:-1]))
         return (torch.tensor(np.stack(out), dtype=points.dtype, device=points.device),
@@ -322,7 +332,7 @@ class SurfaceIndex:
         key = (obj_id, float(weight))
         if key not in self._coloured:
             f = icp_colour_features(torch.from_numpy(col).double()).numpy()
-            self._coloured[key] = cKDTree(np.concatenate([self.trees[obj_id].data, weight * f], 1))
+            self._coloured[key] = NeighbourIndex([np.concatenate([self.points(obj_id), weight * f], 1)])
         return self._coloured[key]
 
     def query(self, obj_ids, points: Tensor) -> tuple[Tensor, Tensor | None]:
@@ -331,7 +341,8 @@ class SurfaceIndex:
         pts = points.detach().cpu().double().numpy()
         ds, cs = [], []
         for b, obj_id in enumerate(int(i) for i in obj_ids):
-            d, i = self.trees[obj_id].query(pts[b].reshape(-1, 3))
+            i = self._nearest(obj_id, pts[b].reshape(-1, 3))
+            d = np.linalg.norm(self.points(obj_id)[i] - pts[b].reshape(-1, 3), axis=1)
             ds.append(d.reshape(pts.shape[1:-1]))
             col = self.colours[obj_id]
             cs.append(None if col is None else col[i].reshape(*pts.shape[1:-1], 3))

@@ -17,6 +17,9 @@ from collections.abc import Mapping
 import cv2
 import numpy as np
 
+from rede.core.transforms import project as project_points
+from rede.core.transforms import transform_points
+
 TRUE_COLOUR = (0, 200, 0)        # RGB
 EST_COLOUR = (230, 20, 20)
 _SHIFT = 4                       # fractional bits of the vertex coordinates given to OpenCV
@@ -26,12 +29,8 @@ NEAR = 1e-3                      # metres: triangles with a vertex closer than t
 def project(points: np.ndarray, T: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Model points (N, 3) under pose T (4, 4) through K (3, 3) -> (pixels (N, 2) float64,
     camera depths z (N,)); pixel = (u, v), u to the right, v down."""
-    p = np.asarray(points, np.float64) @ np.asarray(T, np.float64)[:3, :3].T + \
-        np.asarray(T, np.float64)[:3, 3]
-    z = p[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = (p @ np.asarray(K, np.float64).T)[:, :2] / z[:, None]
-    return uv, z
+    p = transform_points(T, points)
+    return project_points(p, K), p[:, 2]
 
 
 def silhouette(vertices: np.ndarray, faces: np.ndarray, T: np.ndarray, K: np.ndarray,

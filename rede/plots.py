@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.atomic import save_figure
+from rede.core.atomic import save_figure
 
 #: Occlusion bins (1 - visib_fract) of the occlusion curve.
 OCCLUSION_BINS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)

@@ -40,8 +40,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from rede.geometry import inverse_transform_points, nearest_neighbors, safe_norm, \
-    transform_points
+from rede.geometry import (
+    inverse_transform_points,
+    nearest_neighbors,
+    safe_norm,
+    transform_points,
+)
 from rede.network import PerObjectLinear, fill_preset
 
 #: Feature sizes of each preset; ``None`` fields of :class:`RefinerConfig` take these.

@@ -100,7 +100,7 @@ def page(title: str, sections: Iterable[str], subtitle: str = "") -> str:
 
 def write_page(path: str | Path, title: str, sections: Iterable[str], subtitle: str = "") -> Path:
     """Write :func:`page` to ``path`` atomically -> path."""
-    from datagen.bop import atomic_write_bytes
+    from rede.core.bop import atomic_write_bytes
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

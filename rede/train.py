@@ -57,8 +57,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Optional
 
-from sim.config import ConfigError, add_config_arguments, build_config, from_dict, to_dict
-from sim.errors import UserError
+from rede.core.config import (
+    ConfigError,
+    add_config_arguments,
+    build_config,
+    from_dict,
+    to_dict,
+)
+from rede.core.errors import UserError
 
 logger = logging.getLogger(__name__)
 
@@ -410,8 +416,9 @@ class RunLog:
         if keep_before_epoch is not None and self.path.is_file():
             with open(self.path, newline="") as f:
                 rows = [r for r in csv.DictReader(f) if int(r["epoch"]) < keep_before_epoch]
-        from datagen.bop import atomic_write_bytes
         import io
+
+        from rede.core.bop import atomic_write_bytes
 
         buf = io.StringIO()
         w = csv.DictWriter(buf, self.fields, extrasaction="ignore")
@@ -562,15 +569,15 @@ def _train(cfg: TrainConfig, data_root, split: str, out_dir: Path, progress: boo
     import torch
     import yaml
     from torch.utils.data import DataLoader
-    from sim.logs import progress_bar
 
     from rede.api import EstimatorSettings, PoseEstimator, predict_pose
     from rede.checkpoint import load_checkpoint, save_checkpoint
+    from rede.core.bop import atomic_write_bytes
+    from rede.core.logs import progress_bar
     from rede.data import worker_init_fn
     from rede.distributed import ShardSampler, unwrap
     from rede.loss import rede_loss
     from rede.network import REDENet
-    from datagen.bop import atomic_write_bytes
 
     main = dist.is_main
     progress = progress and main

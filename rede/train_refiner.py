@@ -50,10 +50,25 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Optional
 
-from rede.train import LR_SCHEDULES, RunLog, _factory, _section, check_resume_config, \
-    check_training_options, epoch_seed, learning_rate, resolve_device
-from sim.config import ConfigError, add_config_arguments, build_config, from_dict, to_dict
-from sim.errors import UserError
+from rede.core.config import (
+    ConfigError,
+    add_config_arguments,
+    build_config,
+    from_dict,
+    to_dict,
+)
+from rede.core.errors import UserError
+from rede.train import (
+    LR_SCHEDULES,
+    RunLog,
+    _factory,
+    _section,
+    check_resume_config,
+    check_training_options,
+    epoch_seed,
+    learning_rate,
+    resolve_device,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -128,7 +143,6 @@ def validation_metrics(estimator, val_ds, max_samples: int, batch_size: int,
     """Mean-over-objects {adds_auc, add_s_auc, adds_below_2cm} (percent), ``add_s_mean``
     (metres, mean ADD(-S) of the estimated samples: DenseFusion's refine-margin test) and
     ``count``, ``failed`` of ``estimator`` on at most ``max_samples`` samples of ``val_ds``."""
-    import numpy as np
 
     from rede.evaluate import evenly_spaced, run_estimator, summarize
 
@@ -169,13 +183,18 @@ def train_refiner(cfg: RefinerTrainConfig, ckpt: str | Path, data_root: str | Pa
     import torch
     import yaml
     from torch.utils.data import DataLoader
-    from sim.logs import progress_bar
 
-    from datagen.bop import atomic_write_bytes
     from rede.api import EstimatorSettings, PoseEstimator
     from rede.checkpoint import load_checkpoint, save_checkpoint
+    from rede.core.bop import atomic_write_bytes
+    from rede.core.logs import progress_bar
     from rede.data import worker_init_fn
-    from rede.refiner import PoseRefiner, perturb_poses, refiner_distances, train_refiner_step
+    from rede.refiner import (
+        PoseRefiner,
+        perturb_poses,
+        refiner_distances,
+        train_refiner_step,
+    )
     from rede.train import TrainConfig, build_datasets
 
     ckpt, data_root, out_dir = Path(ckpt), Path(data_root), Path(out_dir)

@@ -24,7 +24,7 @@ are kept or dropped by their visible pixel count (``min_pixels``, read from the 
 Models (:func:`load_ycbv_models`), all in the YCB-Video model frame, metres:
 
 - YCB-Video's ``models/<name>/points.xyz``; ids from ``ROOT/image_sets/classes.txt`` when
-  there is one, else from the YCB-Video table shipped with :mod:`sim.ycb_fetch`;
+  there is one, else from the YCB-Video table shipped with :mod:`sim.scene.ycb_fetch`;
 - a YCB objects folder (``<id>/google_16k/textured.obj`` + ``objects.json``, as
   ``rede assets fetch-ycb`` writes it), each mesh moved into the YCB-Video frame with its
   ``T_g16k_to_ycbv`` (``v_ycbv = T v_g16k``);
@@ -45,11 +45,17 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from datagen import bop
+from rede.core import bop
+from rede.core.errors import UserError
 from rede.data import AnnotatedFrame, DataError
-from rede.keypoints import N_DENSE, ObjectInfo, ObjectTable, load_object_table, model_keypoints, \
-    sample_model_points
-from sim.errors import UserError
+from rede.keypoints import (
+    N_DENSE,
+    ObjectInfo,
+    ObjectTable,
+    load_object_table,
+    model_keypoints,
+    sample_model_points,
+)
 
 SUFFIXES = {"color": "-color.png", "depth": "-depth.png", "label": "-label.png",
             "meta": "-meta.mat"}
@@ -257,7 +263,7 @@ def object_info(obj_id: int, vertices: np.ndarray, faces: np.ndarray | None, sym
     """An :class:`ObjectInfo` from a mesh (vertices (V, 3) metres, faces (F, 3)) or a point
     cloud (faces None), as :func:`rede.keypoints.compute_object_info` makes it from a PLY:
     area-uniform samples (a cloud: its points, shuffled), FPS keypoints + the box centre."""
-    from sim.objects import mesh_diameter
+    from rede.core.bop import mesh_diameter
 
     v = np.asarray(vertices, np.float64)
     rng = np.random.default_rng(seed)
@@ -300,8 +306,8 @@ def _read_xyz(path: Path) -> np.ndarray:
 
 def _ycbv_names(classes: Path | None) -> dict[str, tuple[int, bool]]:
     """name -> (YCB-Video id, symmetric_for_adds): classes.txt order when given, else (and for
-    the symmetry) the table shipped with sim.ycb_fetch."""
-    from sim.ycb_fetch import ycbv_table
+    the symmetry) the table in rede.core.ycb."""
+    from rede.core.ycb import ycbv_table
 
     table = ycbv_table()
     sym = {k: bool(v.get("symmetric_for_adds", False)) for k, v in table.items()}
@@ -322,7 +328,7 @@ def load_ycbv_models(models: Path, obj_ids=None, n_model_points: int = 500, n_fp
     Raises :class:`YCBVFormatError` naming the folder when an object of ``obj_ids`` has no
     model there (``strict``; else it is left out) or when there is no model at all.
     """
-    from sim.objects import is_ycb_layout
+    from rede.core.ycb import is_ycb_layout
 
     models = Path(models)
     if not models.is_dir():

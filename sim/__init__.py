@@ -1,8 +1,9 @@
-"""REDE-Sim simulation: object sets, PyBullet clutter scenes, cameras, rendering, robot and env."""
+"""REDE-Sim simulation, in two parts: :mod:`sim.scene` (object sets, PyBullet clutter piles,
+cameras, rendering, sensor noise) and, on top of it, :mod:`sim.grasp` (the grasp benchmark).
 
-from sim.quiet import import_pybullet as _import_pybullet
-
-_import_pybullet()  # once, quietly: later ``import pybullet`` statements find it loaded
+Importing ``sim`` registers the ``rede/PickClutter-v0`` Gymnasium environment by name (the
+entry point is a string, so neither PyBullet nor the env module loads until ``gymnasium.make``).
+"""
 
 
 def _register_envs() -> None:

@@ -58,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--draw", type=Path, default=None, metavar="DIR",
                    help="also draw each grasp set as DIR/<name>.png")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    from sim.config import add_config_arguments
+    from rede.core.config import add_config_arguments
     from sim.grasp.grasps import GraspConfig
     add_config_arguments(p, GraspConfig)
 
@@ -76,7 +76,12 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _fetch(args) -> int:
-    from sim.ycb_fetch import YCB_BASE_URL, fetch_ycb, is_complete, resolve_ycb_ids
+    from sim.scene.ycb_fetch import (
+        YCB_BASE_URL,
+        fetch_ycb,
+        is_complete,
+        resolve_ycb_ids,
+    )
     out = fetch_ycb(args.out, objects=args.objects, base_url=args.base_url or YCB_BASE_URL,
                     force=args.force, progress=not args.quiet, retries=args.retries)
     ids = resolve_ycb_ids(args.objects)
@@ -86,7 +91,7 @@ def _fetch(args) -> int:
 
 
 def _list(args) -> int:
-    from sim.objects import load_objects, object_diameter
+    from sim.scene.objects import load_objects, object_diameter
     specs = load_objects(args.objects, units=args.units)
     print(f"{'id':>3}  {'name':<26} {'mass_kg':>8}  {'symmetric':<9} {'diameter_mm':>11}")
     for s in specs:
@@ -96,9 +101,9 @@ def _list(args) -> int:
 
 
 def _grasps(args) -> int:
-    from sim.config import build_config, load_yaml
+    from rede.core.config import build_config, load_yaml
     from sim.grasp.grasps import GraspConfig, build_grasp_sets, draw_grasps
-    from sim.objects import load_mesh, load_objects, select_objects
+    from sim.scene.objects import load_mesh, load_objects, select_objects
     section = None
     if args.config is not None and isinstance(load_yaml(args.config).get("grasps"), dict):
         section = "grasps"

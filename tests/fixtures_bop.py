@@ -13,7 +13,7 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from datagen import bop
+from rede.core import bop
 
 H, W = 120, 160
 K = np.array([[240.0, 0.0, 80.0], [0.0, 240.0, 60.0], [0.0, 0.0, 1.0]])

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import cv2
 
-from datagen import bop
+from rede.core import bop
 
 
 def _copy_models(src: Path, dst: Path, strip_symmetries: bool) -> None:

@@ -1,7 +1,7 @@
 """A tiny REDE training set-up shared by test_train / test_api / test_evaluate.
 
 The data set is :mod:`fixtures_bop` (a ray-cast box and cylinder, written with
-``datagen.bop.SceneWriter``) as split ``train``; the network is a shrunken light preset on
+``rede.core.bop.SceneWriter``) as split ``train``; the network is a shrunken light preset on
 96-point, 32 px crops, so that an epoch over its ~22 samples takes a fraction of a second on
 one CPU thread.
 """
@@ -10,15 +10,15 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import fixtures_bop
 import torch
 
-import fixtures_bop
 from rede.checkpoint import save_checkpoint
+from rede.core.config import to_dict
 from rede.data import DataConfig
 from rede.keypoints import load_object_table
 from rede.network import NetworkConfig, REDENet
 from rede.train import TrainConfig, train
-from sim.config import to_dict
 
 SPLIT = "train"
 

@@ -1,11 +1,10 @@
 """rede eval --ablation: the five-row table for ground-truth and noisy masks, JSON, plot."""
 import json
 
+import fixtures_rede
 import numpy as np
 import pytest
-import torch
 
-import fixtures_rede
 from rede.ablation import VARIANTS, ablation
 from rede.cli import main
 from rede.evaluate import evaluate

@@ -1,17 +1,17 @@
 """PoseEstimator: one batched pass per frame, skipped objects, input validation."""
 import warnings
 
+import fixtures_bop
+import fixtures_rede
 import numpy as np
 import pytest
 import torch
 
-import fixtures_bop
-import fixtures_rede
-from datagen import bop
 from rede import metrics
 from rede.api import EstimatorSettings, InputError, PoseEstimator
 from rede.checkpoint import CheckpointError
-from sim.config import ConfigError
+from rede.core import bop
+from rede.core.config import ConfigError
 
 
 @pytest.fixture(scope="module")

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from rede import augment as A
+from rede.core.config import ConfigError
 from rede.masks import MaskNoiseConfig, degrade_mask, shift_mask
-from sim.config import ConfigError
 
 
 def _ellipse_mask(H=120, W=160):

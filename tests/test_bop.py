@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from datagen import bop
+from rede.core import bop
 
 
 def _frame(rng, H=48, W=64, n=2):

@@ -1,9 +1,16 @@
 import numpy as np
 import pytest
 
-from sim.camera import (CameraConfig, CameraIntrinsics, backproject, look_at, opencv_to_opengl,
-                        project, sample_camera_poses)
-from sim.errors import UserError
+from rede.core.errors import UserError
+from rede.core.transforms import backproject_depth as backproject
+from rede.core.transforms import project
+from sim.scene.camera import (
+    CameraConfig,
+    CameraIntrinsics,
+    look_at,
+    opencv_to_opengl,
+    sample_camera_poses,
+)
 
 
 def _is_rotation(R):

@@ -54,14 +54,16 @@ def test_bad_config_file_is_one_line(tmp_path):
     ("rede.train.TrainConfig", {"epochs": "8"}, "epochs", "int"),
     ("rede.train.TrainConfig", {"lr": "fast"}, "lr", "float"),
     ("rede.train.TrainConfig", {"crop_cache": "yes"}, "crop_cache", "bool"),
-    ("sim.scene.SceneConfig", {"objects_per_scene": [2, "x"]}, "objects_per_scene", "tuple"),
+    ("sim.scene.builder.SceneConfig", {"objects_per_scene": [2, "x"]}, "objects_per_scene", "tuple"),
     ("sim.grasp.env.PickClutterConfig", {"grasp": {"suction": {"radius": "big"}}}, "radius",
      "float"),
 ])
 def test_yaml_values_are_type_checked(tmp_path, cls_path, data, key, expected):
     import importlib
+
     import yaml
-    from sim.config import ConfigError, from_dict, load_yaml
+
+    from rede.core.config import ConfigError, from_dict, load_yaml
     module, name = cls_path.rsplit(".", 1)
     cls = getattr(importlib.import_module(module), name)
     path = tmp_path / "cfg.yaml"

@@ -1,16 +1,20 @@
 """The training crop cache: each frame decoded once, samples drawn from the cached crops."""
 from __future__ import annotations
 
+import fixtures_bop
 import numpy as np
 import pytest
 import torch
 from torch.utils.data import DataLoader
 
 from rede.crop_cache import build_crop_cache, source_pixels
-from rede.data import (BOPFrameSource, BOPPoseDataset, DataConfig, crop_and_sample,
-                       extract_roi, sample_cached_crop, square_box)
-
-import fixtures_bop
+from rede.data import (
+    BOPFrameSource,
+    BOPPoseDataset,
+    DataConfig,
+    crop_and_sample,
+    sample_cached_crop,
+)
 
 CFG = DataConfig(num_points=128, crop_size=32, min_valid_points=20, n_model_points=200,
                  augment=False)

@@ -2,6 +2,7 @@
 import shutil
 
 import cv2
+import fixtures_bop
 import numpy as np
 import pytest
 import torch
@@ -9,13 +10,18 @@ import trimesh
 from scipy.spatial import cKDTree
 from torch.utils.data import DataLoader
 
-from datagen import bop
 from rede.augment import AugmentConfig
-from rede.data import (BOPPoseDataset, DataConfig, DataError, crop_and_sample, extract_roi,
-                       square_box, worker_init_fn)
-from sim.config import ConfigError
-
-import fixtures_bop
+from rede.core import bop
+from rede.core.config import ConfigError
+from rede.data import (
+    BOPPoseDataset,
+    DataConfig,
+    DataError,
+    crop_and_sample,
+    extract_roi,
+    square_box,
+    worker_init_fn,
+)
 
 CFG = DataConfig(num_points=128, crop_size=32, min_valid_points=20, n_model_points=200)
 

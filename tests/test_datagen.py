@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from datagen import bop
+from rede.core import bop
 
 SMALL = ["--width", "320", "--height", "240", "--views", "2", "--objects-per-scene", "3", "4",
          "--quiet"]
@@ -50,7 +50,7 @@ def ycb_set(tmp_path_factory, ycb_dir, cache_dir):
 
 
 def test_coco_annotations_decode_to_the_visible_masks(ycb_set):
-    from datagen.coco import rle_decode
+    from rede.core.coco import rle_decode
     for scene in sorted((ycb_set / "train").iterdir()):
         coco = _json(scene / "scene_gt_coco.json")
         gt, info = _json(scene / "scene_gt.json"), _json(scene / "scene_gt_info.json")
@@ -86,7 +86,7 @@ def test_coco_annotations_decode_to_the_visible_masks(ycb_set):
 def test_uncompressed_rle_without_pycocotools(monkeypatch, caplog):
     import builtins
 
-    from datagen import coco
+    from rede.core import coco
     real_import = builtins.__import__
 
     def no_pycocotools(name, *args, **kw):
@@ -105,15 +105,15 @@ def test_uncompressed_rle_without_pycocotools(monkeypatch, caplog):
     for m, p, c in zip(masks, plain, compressed):
         assert isinstance(p["counts"], list) and sum(p["counts"]) == m.size
         assert np.array_equal(coco.rle_decode(p), m) and np.array_equal(coco.rle_decode(c), m)
-        from pycocotools import mask as mask_utils      # the COCO API reads ours too
+        from pycocotools import mask as mask_utils  # the COCO API reads ours too
         obj = mask_utils.frPyObjects(p, *p["size"])
         assert np.array_equal(mask_utils.decode(obj).astype(bool), m)
 
 
 def test_depth_agrees_with_models_and_poses(ycb_set):
     """Back-projected mask_visib depth lies on the posed model surface (median < 2 mm)."""
-    from scipy.spatial import cKDTree
     import trimesh
+    from scipy.spatial import cKDTree
 
     cam = bop.load_camera(ycb_set)
     assert (cam["width"], cam["height"]) == (640, 480)

@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 import pytest
 
+from rede.core.config import ConfigError
 from rede.report import local_references, page, table
-from sim.config import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
 GRASP_OBJECTS = ("can_soup", "bottle", "l_block")
@@ -45,7 +45,7 @@ def test_progress_and_the_named_per_object_table_are_printed(tiny):
     for k in range(1, 7):
         assert f"[{k}/6]" in text
     ev = json.loads((out / "report" / "eval.json").read_text())
-    from sim.objects import load_objects
+    from sim.scene.objects import load_objects
     names = {s.obj_id: s.name for s in load_objects("procedural")}
     evaluated = [r["obj_id"] for r in ev["objects"]]
     assert evaluated and sum(r["count"] for r in ev["objects"]) == ev["settings"]["n_samples"]
@@ -78,7 +78,7 @@ def test_report_page_references_only_files_that_exist(tiny):
 
 
 def test_overlays_are_drawn_on_the_test_frames(tiny):
-    from datagen import bop
+    from rede.core import bop
     from rede.overlay import EST_COLOUR, TRUE_COLOUR
 
     out = tiny[0]

@@ -8,19 +8,24 @@ import subprocess
 import sys
 from pathlib import Path
 
+import fixtures_rede
 import numpy as np
 import pytest
 import torch
 import yaml
 from torch.utils.data import DataLoader
 
-import fixtures_rede
 from rede.api import PoseEstimator
 from rede.checkpoint import load_checkpoint
-from rede.distributed import (DistributedError, ShardSampler, launch_env,
-                              process_device, process_group)
+from rede.core.config import ConfigError, to_dict
+from rede.distributed import (
+    DistributedError,
+    ShardSampler,
+    launch_env,
+    process_device,
+    process_group,
+)
 from rede.train import build_datasets, epoch_seed, local_batch_size, train, validate
-from sim.config import ConfigError, to_dict
 
 REPO = Path(__file__).resolve().parents[1]
 SPLIT = fixtures_rede.SPLIT

@@ -9,8 +9,8 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from rede import doe
+from rede.core.errors import UserError
 from rede.geometry import transform_points
-from sim.errors import UserError
 
 K = 9
 

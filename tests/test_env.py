@@ -7,10 +7,10 @@ from gymnasium.utils.env_checker import check_env
 
 import sim  # noqa: F401  (registers the env)
 from sim.grasp.env import InvalidActionError, PickClutterEnv, check_pose
-from sim.grasp.runner import run_episode
-from sim.objects import sample_surface_points
 from sim.grasp.pose_sources import OraclePoseSource
+from sim.grasp.runner import run_episode
 from sim.grasp.task import FAILURES
+from sim.scene.objects import sample_surface_points
 
 NAMES = ("005_tomato_soup_can", "061_foam_brick", "011_banana")
 

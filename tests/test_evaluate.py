@@ -2,13 +2,12 @@
 import json
 import shutil
 
+import fixtures_rede
 import numpy as np
 import pytest
-import torch
 
-import fixtures_rede
-from datagen import bop
 from rede.cli import main
+from rede.core import bop
 from rede.evaluate import evaluate, evenly_spaced
 from rede.plots import accuracy_curve, occlusion_accuracy
 

@@ -10,10 +10,16 @@ import numpy as np
 import pytest
 import trimesh
 
-from sim.errors import UserError
-from sim.objects import load_mesh, load_objects
-from sim.ycb_fetch import (YCBV_OBJECTS, FetchError, fetch_ycb, object_url, resolve_ycb_ids,
-                           ycbv_table)
+from rede.core.errors import UserError
+from rede.core.ycb import ycbv_table
+from sim.scene.objects import load_mesh, load_objects
+from sim.scene.ycb_fetch import (
+    YCBV_OBJECTS,
+    FetchError,
+    fetch_ycb,
+    object_url,
+    resolve_ycb_ids,
+)
 
 OBJS = ("002_master_chef_can", "024_bowl")
 
@@ -262,7 +268,7 @@ def test_a_cut_transfer_resumes_with_a_range_request(flaky, tmp_path):
     assert handler.ranges == [None, f"bytes={size // 2}-"]
     assert not (out / ".partial").exists()                    # nothing left behind
     # a part left by an earlier run (killed) is resumed by the next one
-    from sim.ycb_fetch import partial_dir
+    from sim.scene.ycb_fetch import partial_dir
     part = partial_dir(tmp_path / "next") / "002_master_chef_can_google_16k.tgz.part"
     part.parent.mkdir(parents=True)
     data = _archive(root, "002_master_chef_can").read_bytes()
@@ -295,7 +301,7 @@ def test_sha256_mismatch_is_refused_and_a_match_passes(flaky, tmp_path, caplog):
 
 
 def test_the_package_table_holds_valid_digests():
-    from sim.ycb_fetch import archive_digests
+    from sim.scene.ycb_fetch import archive_digests
     for obj, digest in archive_digests().items():
         assert obj in YCBV_OBJECTS and len(digest) == 64 and int(digest, 16) >= 0
 

@@ -6,10 +6,17 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from sim.grasp.grasps import (GraspConfig, GraspTrialWorld, draw_grasps, filter_collision,
-                        grasp_cache_path, load_or_build_grasps, sample_antipodal_grasps,
-                        simulate_grasp)
-from sim.objects import ObjectSpec, load_mesh
+from sim.grasp.grasps import (
+    GraspConfig,
+    GraspTrialWorld,
+    draw_grasps,
+    filter_collision,
+    grasp_cache_path,
+    load_or_build_grasps,
+    sample_antipodal_grasps,
+    simulate_grasp,
+)
+from sim.scene.objects import ObjectSpec, load_mesh
 
 FAST = dict(n_candidates=400, max_simulated=6, trials=2)
 

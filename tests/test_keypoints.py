@@ -1,13 +1,12 @@
 """Keypoints, model samples and the cached per-object table."""
+import fixtures_bop
 import numpy as np
 import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from datagen import bop
 from rede import keypoints as kp
-
-import fixtures_bop
+from rede.core import bop
 
 
 @pytest.fixture(scope="module")

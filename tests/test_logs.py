@@ -5,7 +5,7 @@ import logging
 import pytest
 
 from rede import cli
-from sim.logs import configure_logging, progress_enabled
+from rede.core.logs import configure_logging, progress_enabled
 
 
 def test_library_records_reach_stderr_with_their_level(capsys):
@@ -71,7 +71,7 @@ def test_input_errors_are_one_line_and_bugs_keep_their_traceback(monkeypatch, ca
 
 def test_fetch_progress_lines_are_visible(tmp_path, capsys):
     """rede assets fetch-ycb's info lines (an object already there) reach the user."""
-    from sim.ycb_fetch import YCBV_OBJECTS
+    from sim.scene.ycb_fetch import YCBV_OBJECTS
     out = tmp_path / "ycb"
     g = out / YCBV_OBJECTS[0] / "google_16k"
     g.mkdir(parents=True)

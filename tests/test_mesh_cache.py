@@ -4,8 +4,13 @@ import os
 import numpy as np
 import trimesh
 
-from sim import mesh_cache
-from sim.objects import _load_mesh_cached, default_cache_dir, load_objects, select_objects
+from sim.scene import mesh_cache
+from sim.scene.objects import (
+    _load_mesh_cached,
+    default_cache_dir,
+    load_objects,
+    select_objects,
+)
 
 
 def _same(a, b):

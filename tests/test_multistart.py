@@ -7,9 +7,9 @@ import roma
 import torch
 
 from rede import multistart as ms
+from rede.core.config import ConfigError
 from rede.icp import icp
 from rede.metrics import add
-from sim.config import ConfigError
 
 
 def _box_surface(n: int, size=(0.16, 0.08, 0.04), seed: int = 0) -> np.ndarray:

@@ -1,8 +1,14 @@
 import pytest
 import torch
 
-from rede.network import (NetworkConfig, PRESETS, REDENet, count_parameters, sample_pixels)
-from sim.config import from_dict, to_dict
+from rede.core.config import from_dict, to_dict
+from rede.network import (
+    PRESETS,
+    NetworkConfig,
+    REDENet,
+    count_parameters,
+    sample_pixels,
+)
 
 K = 9
 

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from sim.errors import UserError
-from sim.noise import DepthNoiseConfig, apply_depth_noise, axial_std, depth_edges
+from rede.core.errors import UserError
+from sim.scene.noise import DepthNoiseConfig, apply_depth_noise, axial_std, depth_edges
 
 H, W = 120, 160
 

@@ -6,8 +6,16 @@ import numpy as np
 import pytest
 import trimesh
 
-from sim.objects import (ObjectSetError, ObjectSpec, default_cache_dir, load_mesh,
-                         load_objects, object_diameter, sample_surface_points, select_objects)
+from sim.scene.objects import (
+    ObjectSetError,
+    ObjectSpec,
+    default_cache_dir,
+    load_mesh,
+    load_objects,
+    object_diameter,
+    sample_surface_points,
+    select_objects,
+)
 
 YCB_SYMMETRIC = {"024_bowl", "036_wood_block", "051_large_clamp", "052_extra_large_clamp",
                  "061_foam_brick"}

@@ -6,7 +6,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from datagen import png
+from rede.core import png
 
 
 @pytest.fixture(params=["isal", "zlib"])

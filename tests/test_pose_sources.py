@@ -3,9 +3,18 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from sim.grasp.pose_sources import (CentroidGraspSource, NoisyOraclePoseSource, OraclePoseSource,
-                              PoseSourceError, RedePoseSource, centroid_grasp, choose_target,
-                              make_action, make_pose_source, perturb_pose)
+from sim.grasp.pose_sources import (
+    CentroidGraspSource,
+    NoisyOraclePoseSource,
+    OraclePoseSource,
+    PoseSourceError,
+    RedePoseSource,
+    centroid_grasp,
+    choose_target,
+    make_action,
+    make_pose_source,
+    perturb_pose,
+)
 
 
 def fake_obs(ids, shape=(40, 60)):
@@ -110,7 +119,8 @@ def test_make_pose_source_errors():
 
 def test_rede_source_maps_the_ycbv_frame_back_to_the_mesh_frame(tmp_path):
     import fixtures_rede
-    from sim.objects import ObjectSpec
+
+    from sim.scene.objects import ObjectSpec
     root = fixtures_rede.build(tmp_path / "bop", n_scenes=1)
     ckpt = fixtures_rede.untrained_checkpoint(root, tmp_path / "tiny.pt")
     mesh_src = RedePoseSource(ckpt)
@@ -142,11 +152,11 @@ def test_rede_source_maps_the_ycbv_frame_back_to_the_mesh_frame(tmp_path):
 
 def test_rede_source_refuses_a_checkpoint_of_other_objects(tmp_path):
     """YCB ids on the procedural set (the same ids, other shapes) must not pass silently."""
-    import trimesh
-
     import fixtures_rede
+    import trimesh
     from fixtures_bop import BOX_ID
-    from sim.objects import ObjectSpec
+
+    from sim.scene.objects import ObjectSpec
     root = fixtures_rede.build(tmp_path / "bop", n_scenes=1)
     ckpt = fixtures_rede.untrained_checkpoint(root, tmp_path / "tiny.pt")
 

@@ -3,8 +3,8 @@ import pytest
 import trimesh
 from PIL import Image
 
-from sim.objects import load_mesh, load_objects
-from sim.procedural import FILES, OBJECTS, build_procedural_set
+from sim.scene.objects import load_mesh, load_objects
+from sim.scene.procedural import FILES, OBJECTS, build_procedural_set
 
 
 @pytest.fixture(scope="module")

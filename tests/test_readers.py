@@ -7,22 +7,27 @@ import sys
 from pathlib import Path
 
 import cv2
+import fixtures_rede
 import numpy as np
 import pytest
 import scipy.io
 import torch
 from scipy.spatial import cKDTree
 
-import fixtures_rede
-from datagen import bop
 from rede import ycbv
-from rede.bop_targets import BOPTargetSource, load_targets, targets_of_split, write_targets
+from rede.bop_targets import (
+    BOPTargetSource,
+    load_targets,
+    targets_of_split,
+    write_targets,
+)
 from rede.checkpoint import save_checkpoint
 from rede.cli import main
+from rede.core import bop
+from rede.core.config import to_dict
 from rede.data import DataConfig, DataError, PoseDataset
 from rede.keypoints import load_object_table
 from rede.network import REDENet
-from sim.config import to_dict
 
 REPO = Path(__file__).resolve().parents[1]
 SPLIT = "test"
@@ -309,6 +314,7 @@ def test_other_bop_layouts_give_the_same_samples(root, tmp_path, layout):
     samples (poses, masks, depth to its 0.1 mm steps, colour to JPG's error) as the data set
     they were converted from."""
     import fixtures_formats
+
     from rede.data import BOPFrameSource
     src_split = fixtures_rede.SPLIT
     if layout == "blenderproc_pbr":
@@ -344,6 +350,7 @@ def test_other_bop_layouts_give_the_same_samples(root, tmp_path, layout):
 
 def test_train_and_eval_run_on_a_blenderproc_split(root, tmp_path, cache_dir):
     import fixtures_formats
+
     from rede.evaluate import evaluate
     from rede.train import train
     dst = fixtures_formats.to_blenderproc_pbr(root, fixtures_rede.SPLIT, tmp_path / "bp")
@@ -359,6 +366,7 @@ def test_one_run_trains_on_our_data_and_a_blenderproc_split(root, tmp_path, cach
     """--data A --data B:train_pbr: the samples of both, scenes kept apart, crop caches
     joined; a data set whose objects the first one lacks is refused."""
     import fixtures_formats
+
     from rede.multi_data import SCENE_STRIDE, parse_data_sets
     from rede.train import build_datasets
     bp = fixtures_formats.to_blenderproc_pbr(root, fixtures_rede.SPLIT, tmp_path / "bp")

@@ -3,23 +3,23 @@ import csv
 import dataclasses
 import json
 
+import fixtures_rede
 import numpy as np
 import pytest
 import torch
-
-import fixtures_rede
 from fixtures_bop import BOX_ID, CYL_ID
+from test_api import load_frame
+
 from rede import metrics
 from rede.api import PoseEstimator
 from rede.checkpoint import CheckpointError, load_checkpoint
 from rede.cli import main
+from rede.core.config import ConfigError
+from rede.core.errors import UserError
 from rede.data import BOPPoseDataset
 from rede.evaluate import evaluate
 from rede.refiner import PoseRefiner, RefinerConfig, perturb_poses
 from rede.train_refiner import RefinerTrainConfig, train_refiner
-from sim.config import ConfigError
-from sim.errors import UserError
-from test_api import load_frame
 
 SPLIT = fixtures_rede.SPLIT
 TINY_REFINER = dict(point_dims=(32, 64), fusion_dim=64, global_dim=128, head_dims=(64, 32))

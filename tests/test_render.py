@@ -12,10 +12,18 @@ import pybullet_data
 import pytest
 from scipy.spatial import cKDTree
 
-from sim import textures
-from sim.camera import CameraIntrinsics, backproject, look_at, project
-from sim.render import RenderConfig, RenderError, kelvin_to_rgb, load_trimesh, projected_box
-from sim.scene_state import SceneItem, SceneState
+from rede.core.transforms import backproject_depth as backproject
+from rede.core.transforms import project
+from sim.scene import textures
+from sim.scene.camera import CameraIntrinsics, look_at
+from sim.scene.render import (
+    RenderConfig,
+    RenderError,
+    kelvin_to_rgb,
+    load_trimesh,
+    projected_box,
+)
+from sim.scene.scene_state import SceneItem, SceneState
 
 TRAY = Path(pybullet_data.getDataPath()) / "tray" / "tray_textured.obj"
 TRAY_FLOOR_Z = 0.005              # top of the tray's floor at scale 0.5
@@ -52,7 +60,7 @@ def scene(ycb_dir):
 
 @pytest.fixture(scope="module")
 def renderer():
-    from sim.render import Renderer
+    from sim.scene.render import Renderer
     r = Renderer(CameraIntrinsics(), RenderConfig())
     yield r
     r.close()
@@ -194,7 +202,8 @@ def test_pixel_centres_follow_the_opencv_convention(renderer, tmp_path):
 
 def test_background_images_and_scaled_image_size(scene, tmp_path):
     import cv2
-    from sim.render import Renderer
+
+    from sim.scene.render import Renderer
     colour = (10, 200, 30)
     cv2.imwrite(str(tmp_path / "bg.png"), np.full((50, 70, 3), colour[::-1], np.uint8))  # BGR
     with pytest.raises(RenderError):
@@ -216,7 +225,7 @@ def test_background_images_and_scaled_image_size(scene, tmp_path):
 def test_msaa_only_changes_the_colour_at_edges(renderer, scene, frame):
     """msaa=4 (pyrender's own) and the default 0 give the same labels and depth; colours
     differ only along silhouette edges."""
-    from sim.render import Renderer
+    from sim.scene.render import Renderer
     state, T = scene
     with Renderer(CameraIntrinsics(), RenderConfig(msaa=4)) as r4:
         r4.set_scene(state, np.random.default_rng(0))
@@ -265,7 +274,7 @@ def test_a_distractor_in_front_hides_an_object(ycb_dir, renderer, tmp_path):
 
 
 def test_pyrender_internals_that_sim_render_patches():
-    """sim/render.py relies on pyrender 0.1.45's internals (pinned in pyproject.toml); this
+    """sim/scene/render.py relies on pyrender 0.1.45's internals (pinned in pyproject.toml); this
     fails with the name of what changed, before a render goes wrong in a less obvious way."""
     import inspect
     from pathlib import Path
@@ -277,8 +286,8 @@ def test_pyrender_internals_that_sim_render_patches():
     from pyrender.shader_program import ShaderProgramCache
 
     def need(ok, what):
-        assert ok, (f"pyrender {pyrender.__version__}: {what} changed; sim/render.py patches it "
-                    f"(pin pyrender==0.1.45, or update sim/render.py)")
+        assert ok, (f"pyrender {pyrender.__version__}: {what} changed; sim/scene/render.py patches it "
+                    f"(pin pyrender==0.1.45, or update sim/scene/render.py)")
 
     renderer_src = inspect.getsource(pr_renderer.Renderer)
     need("self._program_cache = ShaderProgramCache(" in renderer_src,

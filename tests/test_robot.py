@@ -4,9 +4,21 @@ import pybullet
 import pybullet_data
 import pytest
 
-from sim.bullet import Bullet
-from sim.grasp.gripper import MAX_WIDTH, GripperGeometry, flip_fingers, hand_T_tcp, points_in_boxes
-from sim.grasp.robot import FloatingHand, PandaArm, PandaKinematics, PANDA_READY, pose_error
+from sim.grasp.gripper import (
+    MAX_WIDTH,
+    GripperGeometry,
+    flip_fingers,
+    hand_T_tcp,
+    points_in_boxes,
+)
+from sim.grasp.robot import (
+    PANDA_READY,
+    FloatingHand,
+    PandaArm,
+    PandaKinematics,
+    pose_error,
+)
+from sim.scene.bullet import Bullet
 
 
 def top_down(x: float, y: float, z: float, yaw: float = 0.0) -> np.ndarray:

@@ -10,11 +10,17 @@ import pytest
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
-from sim.bullet import Bullet, PhysicsConfig, urdf_visuals
-from sim.config import ConfigError, from_dict, to_dict
-from sim.hulls import read_parts
-from sim.objects import ObjectSpec
-from sim.scene import SUPPORTS, SceneConfig, SceneError, build_scene, generate_scene
+from rede.core.config import ConfigError, from_dict, to_dict
+from sim.scene.builder import (
+    SUPPORTS,
+    SceneConfig,
+    SceneError,
+    build_scene,
+    generate_scene,
+)
+from sim.scene.bullet import Bullet, PhysicsConfig, urdf_visuals
+from sim.scene.hulls import read_parts
+from sim.scene.objects import ObjectSpec
 
 REPO = Path(__file__).resolve().parents[1]
 NAMES = ["003_cracker_box", "004_sugar_box", "005_tomato_soup_can", "007_tuna_fish_can",
@@ -202,7 +208,7 @@ def test_generate_scene_is_deterministic(objects, bullet, tmp_path):
     code = (
         "import sys, numpy as np; sys.path.insert(0, sys.argv[1]); "
         "from tests.test_scene import ycb_specs; from pathlib import Path; "
-        "from sim.scene import SceneConfig, generate_scene; "
+        "from sim.scene.builder import SceneConfig, generate_scene; "
         "s = generate_scene(ycb_specs(Path(sys.argv[2])), SceneConfig(objects_per_scene=(6, 8), distractors=(1, 2)), 11); "
         "np.save(sys.argv[3], np.stack([it.pose for it in s.items]))")
     subprocess.run([sys.executable, "-c", code, str(REPO), str(objects[0].mesh_path.parents[2]), str(out)],

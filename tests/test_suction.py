@@ -1,17 +1,26 @@
 """The suction cup: the seal test, seal grasps from a mesh, the floating cup in simulation
 (seal, hold, peel, no seal on an edge), its grasp sets and cache keys."""
-import json
 
 import numpy as np
 import pytest
 import trimesh
 
-from sim.config import ConfigError
-from sim.grasp.grasps import (GraspConfig, GraspTrialWorld, grasp_cache_path, grasp_outcome,
-                              load_or_build_grasps)
-from sim.grasp.grasps import diverse_order
-from sim.grasp.suction import SuctionConfig, SuctionGeometry, sample_suction_grasps, seal_holds
-from sim.objects import ObjectSpec
+from rede.core.config import ConfigError
+from sim.grasp.grasps import (
+    GraspConfig,
+    GraspTrialWorld,
+    diverse_order,
+    grasp_cache_path,
+    grasp_outcome,
+    load_or_build_grasps,
+)
+from sim.grasp.suction import (
+    SuctionConfig,
+    SuctionGeometry,
+    sample_suction_grasps,
+    seal_holds,
+)
+from sim.scene.objects import ObjectSpec
 
 R = 0.012
 

@@ -4,7 +4,7 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from sim.symmetry import bop_symmetries
+from sim.scene.symmetry import bop_symmetries
 
 
 def _pose(mesh: trimesh.Trimesh, seed: int) -> tuple[trimesh.Trimesh, np.ndarray]:
@@ -93,7 +93,7 @@ def test_tolerance_is_respected():
 
 
 def test_ycb_symmetric_objects(ycb_dir, cache_dir):
-    from sim.objects import load_mesh, load_objects
+    from sim.scene.objects import load_mesh, load_objects
     specs = {s.name: s for s in load_objects(ycb_dir, cache_dir=cache_dir) if s.symmetric}
     found = {}
     for name, spec in specs.items():

@@ -3,20 +3,25 @@ import argparse
 import csv
 import dataclasses
 
+import fixtures_rede
 import numpy as np
 import pytest
 import torch
 
-import fixtures_rede
-from rede.checkpoint import CheckpointError, load_checkpoint, object_table_from_dict, \
-    object_table_to_dict, save_checkpoint
+from rede.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    object_table_from_dict,
+    object_table_to_dict,
+    save_checkpoint,
+)
 from rede.cli import main
+from rede.core.config import ConfigError, build_config
+from rede.data import BOPFrameSource
 from rede.evaluate import evaluate
 from rede.keypoints import load_object_table
 from rede.network import NetworkConfig, REDENet
 from rede.train import SceneSubset, TrainConfig, learning_rate, split_scenes, train
-from rede.data import BOPFrameSource
-from sim.config import ConfigError, build_config
 
 
 @pytest.fixture(scope="module")
@@ -223,7 +228,8 @@ def test_cli_reports_a_bad_checkpoint_in_one_line(root, tmp_path, capsys):
 
 def test_cli_trains_from_a_yaml_config_with_overrides(root, tmp_path):
     import yaml
-    from sim.config import to_dict
+
+    from rede.core.config import to_dict
     cfg_file = tmp_path / "tiny.yaml"
     cfg_file.write_text(yaml.safe_dump(to_dict(fixtures_rede.tiny_config(
         epochs=5, max_steps_per_epoch=1, val_fraction=0.34))))

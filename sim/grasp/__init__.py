@@ -2,7 +2,7 @@
 cup), their grasp sets, the pick task, the ``rede/PickClutter-v0`` environment, pose sources
 and the ``rede grasp`` runner.
 
-It builds its piles with :mod:`sim.scene` (and friends) and may use :mod:`rede.api` through
+It builds its piles with :mod:`sim.scene` and may use :mod:`rede.api` through
 :mod:`sim.grasp.pose_sources`; nothing below it imports it.  The names here are the public
 surface; the modules behind them may move.
 """

@@ -1,6 +1,6 @@
 """``rede/PickClutter-v0``: pick objects one by one out of a cluttered tray, given their poses.
 
-A Gymnasium environment in panda-gym's layout: one :class:`~sim.bullet.Bullet` (its own
+A Gymnasium environment in panda-gym's layout: one :class:`~sim.scene.bullet.Bullet` (its own
 PyBullet client, so vector envs get one client per env), a robot (:mod:`sim.grasp.robot`: the
 floating Panda hand or the full arm) and a :class:`~sim.grasp.task.PickTask` (the pile, the grasp
 sets, planning and judging picks).  Registered when :mod:`sim` is imported::
@@ -8,7 +8,7 @@ sets, planning and judging picks).  Registered when :mod:`sim` is imported::
     env = gymnasium.make("rede/PickClutter-v0", objects_per_episode=(5, 5), robot="hand")
 
 Episode. ``reset(seed=)`` drops ``objects_per_episode`` objects into the tray
-(:func:`sim.scene.build_scene`) and renders the first observation from an overhead camera
+(:func:`sim.scene.builder.build_scene`) and renders the first observation from an overhead camera
 whose pose is drawn around straight-down per episode.  Each ``step`` is one pick attempt.
 
 Observation (fixed shapes; ``N = objects_per_episode[1]``)::
@@ -24,7 +24,7 @@ Action (a dict)::
 
     obj_id  int, the target
     pose    (4, 4) T_cam_model: the target's estimated pose, model frame -> camera frame;
-            the model frame is the object's mesh frame (sim.objects.load_mesh; datagen's
+            the model frame is the object's mesh frame (sim.scene.objects.load_mesh; datagen's
             default "mesh" model frame)
     score   float in [0, 1], optional (recorded only)
     kind    optional: 0 (default) ``pose`` is an object pose; 1 ``pose`` is a grasp (TCP pose
@@ -69,16 +69,35 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from sim.bullet import Bullet, invert_rigid, pose_to_matrix
-from sim.camera import CameraIntrinsics, look_at
-from sim.config import ConfigError, from_dict
-from sim.errors import UserError
-from sim.grasp.grasps import GraspConfig, GraspSet, load_or_build_grasps, register_surface
-from sim.objects import load_objects, sample_surface, sample_surface_points, select_objects
-from sim.scene import SceneConfig
-from sim.scene_state import SceneItem, SceneState
-from sim.grasp.task import (PickConfig, PickTask, dilate, expand_suction_set, pickable_poses,
-                            prepare_grasp_sets, resting_poses, scene_cloud)
+from rede.core.config import ConfigError, from_dict
+from rede.core.errors import UserError
+from rede.core.transforms import invert_rigid
+from sim.grasp.grasps import (
+    GraspConfig,
+    GraspSet,
+    load_or_build_grasps,
+    register_surface,
+)
+from sim.grasp.task import (
+    PickConfig,
+    PickTask,
+    dilate,
+    expand_suction_set,
+    pickable_poses,
+    prepare_grasp_sets,
+    resting_poses,
+    scene_cloud,
+)
+from sim.scene.builder import SceneConfig
+from sim.scene.bullet import Bullet, pose_to_matrix
+from sim.scene.camera import CameraIntrinsics, look_at
+from sim.scene.objects import (
+    load_objects,
+    sample_surface,
+    sample_surface_points,
+    select_objects,
+)
+from sim.scene.scene_state import SceneItem, SceneState
 
 ENV_ID = "rede/PickClutter-v0"
 ROBOTS = ("hand", "arm", "suction", "auto")
@@ -120,7 +139,7 @@ class PickClutterConfig:
     min_visible_pixels: int = field(default=40, metadata={
         "help": "an object with fewer visible pixels is not reported as visible"})
     depth_noise: bool = field(default=False, metadata={
-        "help": "apply the depth-sensor noise model (sim.noise) to the observed depth"})
+        "help": "apply the depth-sensor noise model (sim.scene.noise) to the observed depth"})
     shading: str = field(default="fast", metadata={
         "help": "renderer shading: fast or pbr", "choices": ("fast", "pbr")})
     max_steps: int | None = field(default=None, metadata={
@@ -204,12 +223,12 @@ def orthonormalize(R: np.ndarray) -> np.ndarray:
 
 
 def adds_distance(T_est: np.ndarray, T_true: np.ndarray, points: np.ndarray) -> float:
-    """ADD-S (m): mean over the truly placed model ``points`` (N, 3) of the distance to the
-    nearest point placed by the estimate; poses (4, 4) in one frame (scipy cKDTree)."""
-    from scipy.spatial import cKDTree
-    est = points @ T_est[:3, :3].T + T_est[:3, 3]
-    true = points @ T_true[:3, :3].T + T_true[:3, 3]
-    return float(cKDTree(est).query(true)[0].mean())
+    """ADD-S (m) of the estimate ``T_est`` (4, 4) against ``T_true`` (4, 4) over the model
+    ``points`` (N, 3): :func:`rede.metrics.adds`, the one ADD-S of the project."""
+    from rede.metrics import adds
+    T_est, T_true = np.asarray(T_est, np.float64), np.asarray(T_true, np.float64)
+    return float(adds(T_est[:3, :3], T_est[:3, 3], T_true[:3, :3], T_true[:3, 3],
+                      np.asarray(points, np.float64)))
 
 
 def overhead_camera(rng: np.random.Generator, cfg: PickClutterConfig,
@@ -271,7 +290,7 @@ class PickClutterEnv(gym.Env):
             raise ConfigError(f"render_mode must be one of {self.metadata['render_modes']}, "
                               f"got {render_mode!r}")
         if isinstance(config, PickClutterConfig):
-            from sim.config import to_dict
+            from rede.core.config import to_dict
             data = to_dict(config)
         else:
             data = dict(config or {})
@@ -351,7 +370,7 @@ class PickClutterEnv(gym.Env):
         """Pickable fraction of each object per effector, and for "any" of them (a resting
         pose counts when one effector can pick it)."""
         from sim.grasp.grasps import effector_geometry
-        from sim.objects import load_mesh
+        from sim.scene.objects import load_mesh
         p = self.cfg.pick
         out: dict[str, dict[int, float]] = {e: {} for e in sets}
         out["any"] = {}
@@ -399,7 +418,7 @@ class PickClutterEnv(gym.Env):
     def _ensure_renderer(self):
         if self._renderer is None:
             os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-            from sim.render import RenderConfig, Renderer
+            from sim.scene.render import RenderConfig, Renderer
             self._renderer = Renderer(self.intrinsics, RenderConfig(shading=self.cfg.shading))
         return self._renderer
 
@@ -481,7 +500,7 @@ class PickClutterEnv(gym.Env):
         out = r.render(self.T_world_cam)
         depth = out.depth
         if self.cfg.depth_noise:
-            from sim.noise import apply_depth_noise
+            from sim.scene.noise import apply_depth_noise
             rng = np.random.default_rng([self._noise_seed, self.steps])
             depth = apply_depth_noise(depth, rng, rgb=out.rgb)
         H, W, N = self.cfg.height, self.cfg.width, self.max_objects

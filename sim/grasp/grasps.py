@@ -38,15 +38,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pybullet
 import pybullet_data
 
-from sim.atomic import atomic_path, save_figure
-from sim.bullet import Bullet, PhysicsConfig
-from sim.config import ConfigError, to_dict
+from rede.core.atomic import atomic_path, save_figure
+from rede.core.config import ConfigError, to_dict
 from sim.grasp.gripper import MAX_WIDTH, GripperGeometry, points_in_boxes
 from sim.grasp.suction import SuctionConfig, SuctionGeometry, sample_suction_grasps
-from sim.objects import ObjectSpec, default_cache_dir, load_mesh
+from sim.scene.bullet import Bullet, PhysicsConfig
+from sim.scene.objects import ObjectSpec, default_cache_dir, load_mesh
+from sim.scene.quiet import import_pybullet
+
+pybullet = import_pybullet()  # without its banner on stderr
 
 #: end effectors with grasp sets: the Panda hand's jaws and a suction cup
 EFFECTORS = ("jaw", "suction")
@@ -103,7 +105,7 @@ class GraspConfig:
     suction: SuctionConfig = field(default_factory=SuctionConfig)
 
     def __post_init__(self):
-        from sim.config import from_dict
+        from rede.core.config import from_dict
         if isinstance(self.physics, dict):
             self.physics = from_dict(PhysicsConfig, self.physics, "physics")
         if isinstance(self.suction, dict):
@@ -148,7 +150,7 @@ def cast_rays(mesh, origins: np.ndarray, directions: np.ndarray, max_distance: f
     BVH ray test on a static concave mesh in a private client (trimesh's ray module would
     need rtree or embree).
     """
-    from sim.bullet import connect
+    from sim.scene.bullet import connect
     origins = np.asarray(origins, float).reshape(-1, 3)
     directions = np.asarray(directions, float).reshape(-1, 3)
     c = connect()
@@ -574,7 +576,7 @@ def build_grasp_set(spec: ObjectSpec, cfg: GraspConfig | None = None,
 
 
 def _progress(total: int, desc: str, enabled: bool):
-    from sim.logs import progress_bar
+    from rede.core.logs import progress_bar
     return progress_bar(total=total, desc=desc, enabled=enabled, leave=False, unit="grasp")
 
 
@@ -638,7 +640,7 @@ def build_grasp_sets(objects: list[ObjectSpec], cfg: GraspConfig | None = None,
 
     ``workers`` > 1 builds the missing sets in that many spawned processes.
     """
-    from sim.logs import progress_bar
+    from rede.core.logs import progress_bar
     cfg = cfg or GraspConfig()
     out: dict[int, GraspSet] = {}
     bar = progress_bar(total=len(objects), desc="grasp sets", unit="object", enabled=progress)

@@ -20,8 +20,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pybullet
 import pybullet_data
+
+from sim.scene.quiet import import_pybullet
+
+pybullet = import_pybullet()  # without its banner on stderr
 
 TCP_OFFSET = 0.1034          # m, flange (hand frame) to the centre of the fingertip pads
 FINGER_JOINT_Z = 0.0584      # m, finger joint origin along the hand's z

@@ -27,9 +27,8 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from sim.bullet import invert_rigid
-from sim.camera import backproject
-from sim.errors import UserError
+from rede.core.errors import UserError
+from rede.core.transforms import backproject_depth, invert_rigid
 
 SOURCES = ("oracle", "noisy", "rede", "centroid")
 POLICIES = ("score", "topmost")
@@ -122,7 +121,7 @@ class RedePoseSource:
     def __init__(self, ckpt, objects=None, model_frame: str = "mesh", device: str = "cpu",
                  icp: bool = False, multi_start: bool = False,
                  multi_start_options: dict | None = None):
-        from rede.api import PoseEstimator           # lazily: the env never needs rede
+        from rede.api import PoseEstimator  # lazily: the env never needs rede
         self.estimator = PoseEstimator.from_checkpoint(ckpt, device=device, icp=icp,
                                                        multi_start=multi_start,
                                                        multi_start_options=multi_start_options)
@@ -191,7 +190,7 @@ class CentroidGraspSource:
         depth = np.asarray(obs["depth"], np.float32)
 
         def world(mask=None):
-            p = backproject(depth, K, mask)
+            p = backproject_depth(depth, K, mask)
             return p @ T_wc[:3, :3].T + T_wc[:3, 3]
         everything = world()
         if not len(everything):
@@ -244,7 +243,8 @@ def check_checkpoint_objects(estimator, objects, tolerance: float = 0.15) -> Non
     """PoseSourceError when an env object and the checkpoint's object of the same id differ
     in size by more than ``tolerance`` (relative diameter): a checkpoint trained on other
     objects (YCB ids on the procedural set, say) would estimate poses of the wrong models."""
-    from sim.objects import load_mesh, mesh_diameter
+    from rede.core.bop import mesh_diameter
+    from sim.scene.objects import load_mesh
 
     bad = []
     for spec in objects or []:
@@ -275,7 +275,7 @@ def make_pose_source(name: str, objects=None, ckpt=None, translation: float = 0.
     if name == "noisy":
         centers = {}
         if objects:
-            from sim.objects import sample_surface_points
+            from sim.scene.objects import sample_surface_points
             centers = {s.obj_id: sample_surface_points(s, 2000).mean(0) for s in objects}
         return NoisyOraclePoseSource(translation, rotation_deg, seed, centers)
     if name == "rede":

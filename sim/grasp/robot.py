@@ -12,7 +12,7 @@ driven by inverse kinematics with null-space rest poses and velocity-bounded joi
 control.  The floating hand (:class:`FloatingHand`, as in VGN) is the hand alone, moved by a
 fixed constraint whose target follows the path: fast, and free of reachability questions.
 
-``sim`` is a :class:`sim.bullet.Bullet` (its clock advances with every step), a
+``sim`` is a :class:`sim.scene.bullet.Bullet` (its clock advances with every step), a
 ``pybullet_utils`` ``BulletClient``, or a raw PyBullet client id.
 """
 from __future__ import annotations
@@ -22,12 +22,21 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-import pybullet
 from scipy.spatial.transform import Rotation, Slerp
 
-from sim.bullet import connect, invert_rigid, matrix_to_pose, pose_to_matrix
-from sim.grasp.gripper import (MAX_WIDTH, PANDA_DIR, PandaFingers, flip_fingers, floating_hand_urdf,
-                         hand_T_tcp)
+from rede.core.transforms import invert_rigid
+from sim.grasp.gripper import (
+    MAX_WIDTH,
+    PANDA_DIR,
+    PandaFingers,
+    flip_fingers,
+    floating_hand_urdf,
+    hand_T_tcp,
+)
+from sim.scene.bullet import connect, matrix_to_pose, pose_to_matrix
+from sim.scene.quiet import import_pybullet
+
+pybullet = import_pybullet()  # without its banner on stderr
 
 PANDA_READY = (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)   # rad, the usual "ready" pose
 
@@ -45,7 +54,7 @@ class _ClientView:
 
 def _client_and_step(sim):
     """(client, step function) for a Bullet, a BulletClient or a client id."""
-    if hasattr(sim, "client") and hasattr(sim, "step"):          # sim.bullet.Bullet
+    if hasattr(sim, "client") and hasattr(sim, "step"):          # sim.scene.bullet.Bullet
         return sim.client, (lambda: sim.step(1))
     client = _ClientView(sim) if isinstance(sim, int) else sim
     return client, client.stepSimulation

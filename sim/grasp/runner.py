@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.atomic import atomic_path, atomic_write_bytes, save_figure
+from rede.core.atomic import atomic_path, atomic_write_bytes, save_figure
 
 ADDS_BINS_MM = (0.0, 5.0, 10.0, 20.0, 40.0, 80.0, float("inf"))
 
@@ -311,7 +311,7 @@ def write_video(frames: list[np.ndarray], path: Path, fps: float = 10.0) -> Path
 def _multi_start_options(args) -> dict | None:
     """``--multi-start-config`` as a mapping (section 'multi_start' if present); the estimator
     checks its fields."""
-    from sim.config import ConfigError, load_yaml
+    from rede.core.config import ConfigError, load_yaml
     if args.multi_start_config is None:
         return None
     if not args.multi_start:
@@ -320,7 +320,7 @@ def _multi_start_options(args) -> dict | None:
 
 
 def _env_config(args):
-    from sim.config import load_yaml
+    from rede.core.config import load_yaml
     from sim.grasp.env import PickClutterConfig
     data = {}
     if args.config is not None:
@@ -328,7 +328,7 @@ def _env_config(args):
         data = data.get("env", data) if isinstance(data.get("env"), dict) else data
     n = args.objects_per_episode
     if len(n) not in (1, 2):
-        from sim.config import ConfigError
+        from rede.core.config import ConfigError
         raise ConfigError(f"--objects-per-episode takes N or MIN MAX, got {n}")
     data["objects_per_episode"] = (n[0], n[-1])
     data["robot"] = args.robot
@@ -343,12 +343,12 @@ def _env_config(args):
     if args.object_names:
         data["object_names"] = tuple(args.object_names)
     data["wall_clock_info"] = True
-    from sim.config import from_dict
+    from rede.core.config import from_dict
     return from_dict(PickClutterConfig, data, str(args.config or "rede grasp"))
 
 
 def run(args: argparse.Namespace) -> int:
-    from sim.config import ConfigError
+    from rede.core.config import ConfigError
     from sim.grasp.env import PickClutterEnv
     from sim.grasp.pose_sources import make_pose_source
     if args.episodes < 1:

@@ -24,11 +24,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import pybullet
 
-from sim.bullet import invert_rigid, matrix_to_pose, pose_to_matrix
-from sim.config import ConfigError, require
+from rede.core.config import ConfigError, require
+from rede.core.transforms import invert_rigid
 from sim.grasp.robot import _Robot
+from sim.scene.bullet import matrix_to_pose, pose_to_matrix
+from sim.scene.quiet import import_pybullet
+
+pybullet = import_pybullet()  # without its banner on stderr
 
 #: an unsealed cup touching nothing reports this "width" (the hand's API), a sealed one 1.0
 OPEN, SEALED = 0.0, 1.0

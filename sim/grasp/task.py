@@ -1,12 +1,12 @@
 """The pick-from-clutter task: which grasps are valid, how a pick runs, how it is judged.
 
-Kept apart from the robot (:mod:`sim.grasp.robot`) and the PyBullet wrapper (:mod:`sim.bullet`), in
+Kept apart from the robot (:mod:`sim.grasp.robot`) and the PyBullet wrapper (:mod:`sim.scene.bullet`), in
 the manner of panda-gym's ``Task``: the environment (:mod:`sim.grasp.env`) owns a :class:`Bullet`,
 a robot and a :class:`PickTask`, and asks the task to build the pile, to plan a grasp from
 what the agent believes, to execute it with the robot and to judge the result.
 
-Frames. World: metres, z up, the tray centred on the origin (:mod:`sim.scene`).  An object's
-*model frame* is its mesh frame (:func:`sim.objects.load_mesh`, the frame of the BOP models
+Frames. World: metres, z up, the tray centred on the origin (:mod:`sim.scene.builder`).  An object's
+*model frame* is its mesh frame (:func:`sim.scene.objects.load_mesh`, the frame of the BOP models
 that datagen writes with its default ``frame="mesh"``).  Grasps follow :mod:`sim.grasp.gripper`:
 (4, 4) TCP poses, +z approaching, x closing.
 
@@ -35,13 +35,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim.bullet import Bullet
-from sim.config import ConfigError
+from rede.core.config import ConfigError
 from sim.grasp.grasps import GraspSet
 from sim.grasp.gripper import MAX_WIDTH, GripperGeometry, points_in_boxes
-from sim.objects import ObjectSpec
-from sim.scene import SUPPORTS, SceneConfig, build_scene
-from sim.scene_state import SceneItem, SceneState
+from sim.scene.builder import SUPPORTS, SceneConfig, build_scene
+from sim.scene.bullet import Bullet
+from sim.scene.objects import ObjectSpec
+from sim.scene.scene_state import SceneItem, SceneState
 
 FAILURES = ("no_valid_grasp", "collision_on_approach", "missed", "slipped", "wrong_object",
             "no_seal", "dropped")
@@ -349,7 +349,7 @@ def prepare_grasp_sets(objects: list[ObjectSpec], grasp_sets: dict[int, GraspSet
                        cfg: PickConfig) -> dict[int, GraspSet]:
     """The grasp sets planning uses: each verified set with its turned variants
     (:func:`expand_grasp_set`, ``cfg.approach_variants``)."""
-    from sim.objects import load_mesh
+    from sim.scene.objects import load_mesh
     if cfg.approach_variants < 1:
         return dict(grasp_sets)
     return {s.obj_id: expand_grasp_set(grasp_sets[s.obj_id], load_mesh(s), cfg.approach_variants,
@@ -361,13 +361,14 @@ def cup_stops_short(T_obj_grasp: np.ndarray, spec: ObjectSpec, radius: float,
                     physics=None, back: float = 0.05) -> np.ndarray:
     """How far (m) before each suction grasp (G, 4, 4) (mesh frame) a cup of rim ``radius``
     coming along its approach first meets the object's *collision* parts, the convex hulls the
-    simulation uses (:meth:`sim.bullet.Bullet.hulls` for ``physics``): (G,), negative when it
+    simulation uses (:meth:`sim.scene.bullet.Bullet.hulls` for ``physics``): (G,), negative when it
     would pass the grasp point.  Rays along the approach through the rim centre and four rim
     points, from ``back`` m behind it; no hit counts as ``-back``."""
     import trimesh
-    from sim.bullet import PhysicsConfig
+
     from sim.grasp.grasps import cast_rays
-    from sim.hulls import load_hulls
+    from sim.scene.bullet import PhysicsConfig
+    from sim.scene.hulls import load_hulls
     physics = physics or PhysicsConfig()
     hulls = load_hulls(spec.collision_path, spec.mesh_path, physics.hull_tolerance / float(spec.scale))
     parts = [trimesh.convex.convex_hull(np.asarray(v, float) * float(spec.scale)) for v in hulls.hulls]
@@ -391,9 +392,10 @@ def expand_suction_set(gs: GraspSet, spec: ObjectSpec, cfg, score_factor: float 
     verified ones' mean; verified grasps first.  An object with no verified grasp gets none
     (its seals did not survive the lifts)."""
     import zlib
+
     from sim.grasp.grasps import _dense_surface, filter_collision
     from sim.grasp.suction import SuctionGeometry, sample_suction_grasps
-    from sim.objects import load_mesh
+    from sim.scene.objects import load_mesh
     if cfg.candidates < 1 or not len(gs):
         return gs
     rng = np.random.default_rng([int(seed), zlib.crc32(spec.name.encode()), 7])
@@ -425,9 +427,9 @@ def scene_cloud(depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
                 exclude: np.ndarray | None = None, voxel: float = 0.004) -> np.ndarray:
     """World points (M, 3) of the valid depth pixels (H, W) outside the ``exclude`` mask
     (H, W) bool, thinned to one per ``voxel``."""
-    from sim.camera import backproject
+    from rede.core.transforms import backproject_depth
     keep = None if exclude is None else ~np.asarray(exclude, bool)
-    pts = backproject(np.asarray(depth), K, keep)
+    pts = backproject_depth(np.asarray(depth), K, keep)
     pts = pts @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
     return voxel_downsample(pts, voxel)
 
@@ -452,7 +454,8 @@ def box_surface_points(half: np.ndarray, spacing: float) -> np.ndarray:
 def body_box_points(client, body: int, spacing: float = 0.005) -> np.ndarray:
     """World points (M, 3) on the box collision shapes of a fixed ``body`` (the tray)."""
     import pybullet
-    from sim.bullet import pose_to_matrix
+
+    from sim.scene.bullet import pose_to_matrix
     T_body = pose_to_matrix(*client.getBasePositionAndOrientation(body))
     out = [np.zeros((0, 3))]
     for shape in client.getCollisionShapeData(body, -1):
@@ -551,7 +554,7 @@ class PickTask:
 
     # ---- scene
     def reset(self, rng: np.random.Generator) -> SceneState:
-        """Build a settled pile (:func:`sim.scene.build_scene`) and track its objects."""
+        """Build a settled pile (:func:`sim.scene.builder.build_scene`) and track its objects."""
         self.state = build_scene(self.bullet, list(self.specs.values()), self.scene_cfg, rng)
         self.bodies = {it.spec.obj_id: it.body_id for it in self.state.objects}
         self.initial_ids = list(self.bodies)

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from sim.errors import UserError
+from rede.core.errors import UserError
 
 
 class CameraConfigError(UserError):
@@ -136,27 +136,6 @@ def sample_camera_poses(rng: np.random.Generator, n: int, target: np.ndarray,
     R_roll[:, 2, 2] = 1.0
     T[:, :3, :3] = T[:, :3, :3] @ R_roll
     return T
-
-
-def project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pixel coordinates (..., 2) of camera-frame points (..., 3) (z > 0) under K (3, 3)."""
-    points = np.asarray(points, float)
-    uvw = points @ np.asarray(K, float).T
-    return uvw[..., :2] / uvw[..., 2:3]
-
-
-def backproject(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
-    """Camera-frame points (M, 3) of the pixels of ``depth`` (H, W) (z, metres) that are > 0
-    and inside the optional boolean ``mask`` (H, W), in row-major pixel order."""
-    valid = depth > 0
-    if mask is not None:
-        valid &= mask.astype(bool)
-    v, u = np.nonzero(valid)
-    z = depth[v, u].astype(np.float64)
-    K = np.asarray(K, float)
-    x = (u - K[0, 2] - K[0, 1] * (v - K[1, 2]) / K[1, 1]) * z / K[0, 0]
-    y = (v - K[1, 2]) * z / K[1, 1]
-    return np.stack([x, y, z], axis=-1)
 
 
 _CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 from scipy.special import ndtri
 
-from sim.errors import UserError
+from rede.core.errors import UserError
 
 
 class NoiseConfigError(UserError):

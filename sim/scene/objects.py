@@ -26,7 +26,6 @@ import json
 import logging
 import os
 import re
-import sys
 import tempfile
 from dataclasses import dataclass
 from functools import lru_cache
@@ -34,15 +33,16 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.atomic import atomic_write_bytes
-from sim.errors import UserError
+from rede.core.atomic import atomic_write_text
+from rede.core.bop import mesh_diameter
+from rede.core.errors import UserError
+from rede.core.ycb import YCB_SUBDIR, is_ycb_layout
 
 log = logging.getLogger(__name__)
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 MESH_SUFFIXES = (".obj", ".ply")
 COLLISION_SUFFIXES = ("_vhacd", "_collision")   # <stem>_vhacd.obj beside <stem>.obj
-YCB_SUBDIR = "google_16k"
 DEFAULT_DENSITY = 500.0        # kg/m^3, for meshes without a given mass (YCB objects: 200-1200)
 FALLBACK_MASS = 0.2            # kg, when the mesh is not watertight (volume undefined)
 VHACD_RESOLUTION = 50_000      # voxels; pybullet's range is 10,000-16,000,000
@@ -96,7 +96,7 @@ def load_objects(source: str | Path | None = None, units: str = "m",
         raise ObjectSetError(f"unknown units {units!r} for {source}; expected one of "
                              f"{', '.join(UNITS)}")
     if str(source) == "procedural":
-        from sim.procedural import build_procedural_set
+        from sim.scene.procedural import build_procedural_set
         return sorted(build_procedural_set(cache_dir), key=lambda s: s.obj_id)
     folder = Path(source).expanduser()
     if str(source) == "ycb" and not folder.is_dir():
@@ -174,27 +174,6 @@ def sample_surface(spec: ObjectSpec, n: int, seed: int = 0) -> tuple[np.ndarray,
 def object_diameter(spec: ObjectSpec) -> float:
     """Largest distance between two vertices of the visual mesh, metres (BOP's diameter)."""
     return mesh_diameter(load_mesh(spec).vertices)
-
-
-def mesh_diameter(vertices: np.ndarray) -> float:
-    """Largest distance between two of the ``(V, 3)`` points (via their convex hull)."""
-    from scipy.spatial import ConvexHull
-    from scipy.spatial.distance import pdist
-    v = np.asarray(vertices, dtype=np.float64)
-    if len(v) < 2:
-        return 0.0
-    try:
-        v = v[ConvexHull(v).vertices]
-    except Exception:  # noqa: BLE001 - degenerate (flat) point sets: use all points
-        pass
-    return float(pdist(v).max())
-
-
-def is_ycb_layout(folder: Path) -> bool:
-    """Whether ``folder`` holds ``objects.json`` or ``<id>/google_16k/`` sub-folders."""
-    folder = Path(folder)
-    return (folder / "objects.json").is_file() or any(
-        (d / YCB_SUBDIR).is_dir() for d in folder.iterdir() if d.is_dir())
 
 
 def obj_material_files(obj_path: Path) -> list[Path]:
@@ -398,7 +377,7 @@ def _check_unique_ids(named_ids: list[tuple[str, int]], folder: Path) -> None:
 def _load_mesh_cached(path: str, mtime_ns: int, scale: float):
     import trimesh
 
-    from sim import mesh_cache
+    from sim.scene import mesh_cache
     stored = mesh_cache.cache_file(default_cache_dir(), path)
     mesh = mesh_cache.load(stored) if stored.is_file() else None
     if mesh is None:
@@ -451,16 +430,11 @@ def _write_parts_obj(path: Path, parts) -> None:
         lines.extend(f"f {a + offset} {b + offset} {c + offset}"
                      for a, b, c in np.asarray(part.faces))
         offset += len(part.vertices)
-    write_text_atomic(path, "\n".join(lines) + "\n")
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to a temporary file beside ``path``, then rename it into place."""
-    atomic_write_bytes(path, text.encode())
+    atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 def _run_vhacd(src: Path, dst: Path, log_path: Path, resolution: int) -> None:
-    from sim.quiet import import_pybullet, quiet_fds
+    from sim.scene.quiet import import_pybullet, quiet_fds
     pybullet = import_pybullet()
     with quiet_fds(1):
         pybullet.vhacd(str(src), str(dst), str(log_path), resolution=int(resolution),

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.atomic import atomic_path
+from rede.core.atomic import atomic_path
 
 FORMAT = 1
 _COLOURS = ("ambient", "diffuse", "specular")

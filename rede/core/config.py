@@ -21,7 +21,7 @@ from typing import Any, TypeVar
 
 import yaml
 
-from sim.errors import UserError
+from rede.core.errors import UserError
 
 T = TypeVar("T")
 

@@ -36,6 +36,11 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
         tmp.write_bytes(data)
 
 
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    atomic_write_bytes(path, text.encode())
+
+
 def save_figure(fig, path: str | Path, close: bool = False, **savefig_kw) -> Path:
     """Write the matplotlib figure ``fig`` to ``path`` atomically as PNG (``savefig_kw`` go to
     ``fig.savefig``); ``close``: ``pyplot.close(fig)`` afterwards, also when saving fails."""

@@ -9,7 +9,7 @@ import ctypes
 import ctypes.util
 import os
 
-from sim.errors import UserError
+from rede.core.errors import UserError
 
 APT_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri libgles2"
 

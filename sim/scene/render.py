@@ -1,4 +1,4 @@
-"""Headless pyrender rendering of a :class:`~sim.scene_state.SceneState`: RGB, depth, instance
+"""Headless pyrender rendering of a :class:`~sim.scene.scene_state.SceneState`: RGB, depth, instance
 and amodal masks, with randomised lights, support/floor textures and background.
 
 One :class:`Renderer` per worker process (it owns an EGL context; pyrender is imported when it
@@ -16,7 +16,7 @@ and converted once per process.  Per frame, :meth:`Renderer.render` makes
 
 Camera convention: OpenCV (``T_world_cam``, x right, y down, z forward; pixel centres at integer
 coordinates).  pyrender wants OpenGL cameras and puts pixel centres at half-integers, so poses
-go through :func:`~sim.camera.opencv_to_opengl` and the principal point is shifted by half a
+go through :func:`~sim.scene.camera.opencv_to_opengl` and the principal point is shifted by half a
 pixel.
 
 Shading: ``"fast"`` (default) is a Lambert + normalised Blinn-Phong shader with pyrender's
@@ -37,10 +37,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from sim import textures
-from sim.camera import CameraIntrinsics, look_at, opencv_to_opengl
-from sim.errors import UserError
-from sim.scene_state import SceneItem, SceneState
+from rede.core.atomic import atomic_write_text
+from rede.core.errors import UserError
+from sim.scene import textures
+from sim.scene.camera import CameraIntrinsics, look_at, opencv_to_opengl
+from sim.scene.scene_state import SceneItem, SceneState
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
 BACKGROUNDS = ("color", "texture", "image")
@@ -222,8 +223,8 @@ def item_meshes(item: SceneItem) -> tuple:
     """The trimesh geometry (metres, mesh frame) drawn for a scene item."""
     if item.spec is not None and tuple(item.scale) == (float(item.spec.scale),) * 3:
         try:
-            from sim.objects import load_mesh
-        except ImportError:  # pragma: no cover - older sim.objects
+            from sim.scene.objects import load_mesh
+        except ImportError:  # pragma: no cover - older sim.scene.objects
             load_mesh = None
         if load_mesh is not None and Path(item.spec.mesh_path) == Path(item.mesh_path):
             return (load_mesh(item.spec),)
@@ -366,9 +367,7 @@ def _fast_frag_path() -> str:
     digest = hashlib.sha1(_FAST_FRAG.encode()).hexdigest()[:12]
     path = Path(tempfile.gettempdir()) / f"rede_sim_fast_mesh_{digest}.frag"
     if not path.is_file() or path.read_text() != _FAST_FRAG:
-        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(_FAST_FRAG)
-        os.replace(tmp, path)
+        atomic_write_text(path, _FAST_FRAG)
     return str(path)
 
 

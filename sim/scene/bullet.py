@@ -2,7 +2,7 @@
 
 In the spirit of panda-gym's ``PyBullet`` class: every call goes through this object's own
 client (DIRECT by default, GUI optional), :meth:`Bullet.reset` brings the world back to a
-deterministic empty state, and bodies are added from :class:`~sim.objects.ObjectSpec` or URDF.
+deterministic empty state, and bodies are added from :class:`~sim.scene.objects.ObjectSpec` or URDF.
 
 Frames. PyBullet reports a body's pose as the pose of its *inertial* frame (centre of mass,
 principal axes). A mesh body made by :meth:`Bullet.add_mesh_body` is placed so that its
@@ -15,7 +15,7 @@ Collision meshes. PyBullet turns an STL (or a one-part OBJ) into a single convex
 would fill a bowl or a mug, and a compound of 70 V-HACD parts per object makes a pile ten
 times slower to simulate than single hulls. The decomposition is therefore read as convex
 parts, merged where that changes the shape by less than ``PhysicsConfig.hull_tolerance``
-(:mod:`sim.hulls`, cached on disk) and handed to PyBullet as a multi-part OBJ (one ``o`` per
+(:mod:`sim.scene.hulls`, cached on disk) and handed to PyBullet as a multi-part OBJ (one ``o`` per
 hull: a compound of convex hulls), written once per client into a temporary folder that
 :meth:`Bullet.close` removes.
 """
@@ -27,13 +27,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pybullet
-from pybullet_utils.bullet_client import BulletClient
 from scipy.spatial.transform import Rotation
 
-from sim.hulls import HullSet, load_hulls
-from sim.objects import ObjectSpec, ObjectSetError
-from sim.quiet import quiet_fds
+from rede.core.transforms import invert_rigid
+from sim.scene.quiet import import_pybullet, quiet_fds
+
+pybullet = import_pybullet()  # first, without its banner on stderr
+
+from pybullet_utils.bullet_client import BulletClient  # noqa: E402  (imports pybullet)
+
+from sim.scene.hulls import HullSet, load_hulls  # noqa: E402
+from sim.scene.objects import ObjectSetError, ObjectSpec  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -72,15 +76,6 @@ def matrix_to_pose(T: np.ndarray) -> tuple[list[float], list[float]]:
     """(4, 4) rigid transform -> (position [3], quaternion x-y-z-w [4]) as PyBullet takes them."""
     T = np.asarray(T, float)
     return T[:3, 3].tolist(), Rotation.from_matrix(T[:3, :3]).as_quat().tolist()
-
-
-def invert_rigid(T: np.ndarray) -> np.ndarray:
-    """Inverse of a (4, 4) rigid transform (rotation transposed, no general matrix inverse)."""
-    T = np.asarray(T, float)
-    Ti = np.eye(4)
-    Ti[:3, :3] = T[:3, :3].T
-    Ti[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return Ti
 
 
 # ---------------------------------------------------------------- URDF visuals (pure)
@@ -213,7 +208,7 @@ class Bullet:
 
     def hulls(self, spec: ObjectSpec) -> HullSet:
         """The convex parts (mesh units) this client simulates for ``spec``: its decomposition
-        merged within ``physics.hull_tolerance`` (see :mod:`sim.hulls`), cached on disk."""
+        merged within ``physics.hull_tolerance`` (see :mod:`sim.scene.hulls`), cached on disk."""
         max_depth = self.physics.hull_tolerance / float(spec.scale)
         return load_hulls(Path(spec.collision_path), Path(spec.mesh_path), max_depth)
 

@@ -9,7 +9,7 @@ Layout::
     ROOT/SPLIT/%06d/scene_camera.json        {im_id: {cam_K, depth_scale, cam_R_w2c, cam_t_w2c}}
     ROOT/SPLIT/%06d/scene_gt.json            {im_id: [{obj_id, cam_R_m2c, cam_t_m2c}]}
     ROOT/SPLIT/%06d/scene_gt_info.json       {im_id: [{bbox_obj, bbox_visib, px_count_*, visib_fract}]}
-    ROOT/SPLIT/%06d/scene_gt_coco.json       COCO instances of the visible masks (datagen.coco)
+    ROOT/SPLIT/%06d/scene_gt_coco.json       COCO instances of the visible masks (rede.core.coco)
     ROOT/SPLIT/%06d/{rgb,depth,mask,mask_visib}/  %06d.{png,jpg}, %06d.png, %06d_%06d.png
 
 Units follow BOP: translations and models in millimetres, depth PNG value * depth_scale = mm.
@@ -25,12 +25,19 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from datagen.png import write_png
-from sim.atomic import atomic_write_bytes  # noqa: F401  (re-exported: bop.atomic_write_bytes)
-from sim.errors import UserError
+from rede.core.atomic import atomic_write_bytes
+from rede.core.errors import UserError
+from rede.core.png import write_png
+
+
+def _cv2():
+    """OpenCV, imported on first image read or write: the BOP JSON and model files need
+    none, and the core layer imports only the standard library, numpy and yaml."""
+    import cv2
+    return cv2
+
 
 DEPTH_SCALE = 0.1  # BOP depth_scale: PNG value * 0.1 = mm (0.1 mm steps, up to 6.5 m)
 
@@ -80,8 +87,10 @@ def _key(k):
 
 def mask_bbox(mask: np.ndarray) -> list[int]:
     """(H, W) bool -> BOP bbox [x, y, w, h], or [-1, -1, -1, -1] when empty."""
-    x, y, w, h = cv2.boundingRect(np.ascontiguousarray(mask, bool).view(np.uint8))
-    return [-1, -1, -1, -1] if w == 0 else [int(x), int(y), int(w), int(h)]
+    rows, cols = np.flatnonzero(np.any(mask, axis=1)), np.flatnonzero(np.any(mask, axis=0))
+    if rows.size == 0:
+        return [-1, -1, -1, -1]
+    return [int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1)]
 
 
 def _box_slices(bbox: list[int]) -> tuple[slice, slice]:
@@ -260,19 +269,31 @@ def load_camera(root: Path) -> dict:
     return cam
 
 
-def model_info(vertices_mm: np.ndarray) -> dict:
-    """(V, 3) mm -> BOP models_info entry without symmetries (diameter: max vertex distance)."""
+def mesh_diameter(vertices: np.ndarray, max_hull_points: int | None = None) -> float:
+    """Largest distance between two of the ``(V, 3)`` points, over their convex hull's
+    vertices (all points when the hull is degenerate, e.g. flat); ``max_hull_points``: a
+    fixed random subset of the hull when it has more (the BOP models_info's bound on cost).
+    scipy is imported here, on first use."""
     from scipy.spatial import ConvexHull
     from scipy.spatial.distance import pdist
 
-    v = np.asarray(vertices_mm, float)
+    v = np.asarray(vertices, dtype=np.float64)
+    if len(v) < 2:
+        return 0.0
     try:
         hull = v[ConvexHull(v).vertices]
-    except Exception:  # degenerate (flat) input: fall back to all vertices
+    except Exception:  # noqa: BLE001 - degenerate (flat) point sets: use all points
         hull = v
-    if len(hull) > 4000:
-        hull = hull[np.random.default_rng(0).choice(len(hull), 4000, replace=False)]
-    d = pdist(hull).max() if len(hull) > 1 else 0.0
+    if max_hull_points is not None and len(hull) > max_hull_points:
+        hull = hull[np.random.default_rng(0).choice(len(hull), max_hull_points, replace=False)]
+    return float(pdist(hull).max()) if len(hull) > 1 else 0.0
+
+
+def model_info(vertices_mm: np.ndarray) -> dict:
+    """(V, 3) mm -> BOP models_info entry without symmetries (diameter: max vertex distance,
+    over at most 4000 hull vertices)."""
+    v = np.asarray(vertices_mm, float)
+    d = mesh_diameter(v, max_hull_points=4000)
     lo, hi = v.min(0), v.max(0)
     return {"diameter": float(d), "min_x": float(lo[0]), "min_y": float(lo[1]), "min_z": float(lo[2]),
             "size_x": float(hi[0] - lo[0]), "size_y": float(hi[1] - lo[1]), "size_z": float(hi[2] - lo[2])}
@@ -359,6 +380,7 @@ def image_path(sdir: Path, kind: str, im_id: int, gt_id: int | None = None) -> P
 
 def load_rgb(path: Path) -> np.ndarray:
     """(H, W, 3) uint8 RGB."""
+    cv2 = _cv2()
     im = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if im is None:
         raise BOPFormatError(f"cannot read image {path}")
@@ -375,6 +397,7 @@ def depth_to_png(depth: np.ndarray, depth_scale: float = DEPTH_SCALE) -> np.ndar
 
 def load_depth(path: Path, depth_scale: float) -> np.ndarray:
     """(H, W) float32 depth in metres, 0 where missing."""
+    cv2 = _cv2()
     im = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if im is None:
         raise BOPFormatError(f"cannot read depth image {path}")
@@ -383,6 +406,7 @@ def load_depth(path: Path, depth_scale: float) -> np.ndarray:
 
 def load_mask(path: Path) -> np.ndarray:
     """(H, W) bool."""
+    cv2 = _cv2()
     im = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if im is None:
         raise BOPFormatError(f"cannot read mask {path}")
@@ -410,7 +434,7 @@ class SceneWriter:
         self.scene_camera: dict = {}
         self.scene_gt: dict = {}
         self.scene_gt_info: dict = {}
-        # scene_gt_coco.json (datagen.coco): images, annotations, categories
+        # scene_gt_coco.json (rede.core.coco): images, annotations, categories
         self.coco, self.coco_min_visib_fract = bool(coco), float(coco_min_visib_fract)
         self.category_ids = None if category_ids is None else [int(i) for i in category_ids]
         self.coco_images: list = []
@@ -430,6 +454,7 @@ class SceneWriter:
             raise ValueError("obj_ids, T_cam_models, amodal and visib must have the same length")
         stem = f"{im_id:06d}"
         if self.rgb_format == "jpg":
+            cv2 = _cv2()
             cv2.imwrite(str(self.tmp / "rgb" / f"{stem}.jpg"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
                         [cv2.IMWRITE_JPEG_QUALITY, self.jpg_quality])
         else:
@@ -461,7 +486,7 @@ class SceneWriter:
         self.scene_gt[im_id] = gts
         self.scene_gt_info[im_id] = infos
         if self.coco:
-            from datagen import coco
+            from rede.core import coco
             H, W = np.asarray(rgb).shape[:2]
             self.coco_images.append(coco.image_entry(im_id, f"rgb/{stem}.{self.rgb_format}", W, H))
             for gt_id in range(n):
@@ -474,7 +499,7 @@ class SceneWriter:
         save_json(self.tmp / "scene_camera.json", self.scene_camera)
         save_json(self.tmp / "scene_gt_info.json", self.scene_gt_info)
         if self.coco:
-            from datagen import coco
+            from rede.core import coco
             ids = self.category_ids if self.category_ids is not None else [
                 a["category_id"] for a in self.coco_annotations]
             atomic_write_bytes(self.tmp / "scene_gt_coco.json", json.dumps(

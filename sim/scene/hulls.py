@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,7 +21,8 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import ConvexHull, QhullError
 
-from sim.objects import ObjectSetError, default_cache_dir
+from rede.core.atomic import atomic_path
+from sim.scene.objects import ObjectSetError, default_cache_dir
 
 
 @dataclass(frozen=True)
@@ -233,7 +232,7 @@ def load_hulls(collision_path: str | Path, mesh_path: str | Path | None = None,
     visual mesh in the same frame, which tells the merging what is inside the object;
     ``max_depth`` (mesh units): how deep a merged hull may reach outside the object (0 keeps
     the parts as they are). Mass properties are those of the parts as given. The result is
-    stored under ``<cache_dir>/hulls`` (default :func:`sim.objects.default_cache_dir`), keyed
+    stored under ``<cache_dir>/hulls`` (default :func:`sim.scene.objects.default_cache_dir`), keyed
     by the files' content and ``max_depth``.
     """
     collision_path = Path(collision_path)
@@ -253,9 +252,7 @@ def load_hulls(collision_path: str | Path, mesh_path: str | Path | None = None,
         except (OSError, KeyError, ValueError):
             pass                                        # unreadable cache entry: recompute
     hs = _compute(collision_path, mesh_path, max_depth)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile(dir=out.parent, suffix=".tmp", delete=False) as f:
-        np.savez(f, vertices=hs.vertices, counts=[len(h) for h in hs.hulls], com=hs.com, axes=hs.axes,
+    with atomic_path(out, ".npz") as tmp:
+        np.savez(tmp, vertices=hs.vertices, counts=[len(h) for h in hs.hulls], com=hs.com, axes=hs.axes,
                  inertia=hs.inertia, radius=hs.radius, n_parts=hs.n_parts)
-    os.replace(f.name, out)
     return hs

@@ -1,6 +1,6 @@
 """Settled clutter scenes: drop objects onto a tray or table, let physics settle them.
 
-:func:`build_scene` works on a live :class:`~sim.bullet.Bullet` (the grasp environment keeps
+:func:`build_scene` works on a live :class:`~sim.scene.bullet.Bullet` (the grasp environment keeps
 the bodies; the data generator keeps one client per worker), :func:`generate_scene` is the
 one-shot version (fresh DIRECT client, built, closed). Both are deterministic: the same objects, config and
 random state give bit-identical poses, whatever ran before in the process.
@@ -21,12 +21,13 @@ from pathlib import Path
 import numpy as np
 import pybullet_data
 
-from sim.bullet import Bullet, PhysicsConfig, invert_rigid, urdf_visuals
-from sim.config import ConfigError
-from sim.errors import UserError
-from sim.hulls import read_parts
-from sim.objects import ObjectSpec
-from sim.scene_state import SceneItem, SceneState
+from rede.core.config import ConfigError
+from rede.core.errors import UserError
+from rede.core.transforms import invert_rigid
+from sim.scene.bullet import Bullet, PhysicsConfig, urdf_visuals
+from sim.scene.hulls import read_parts
+from sim.scene.objects import ObjectSpec
+from sim.scene.scene_state import SceneItem, SceneState
 
 
 class SceneError(UserError):
@@ -99,7 +100,7 @@ class SceneConfig:
             if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
         if isinstance(self.physics, dict):
-            from sim.config import from_dict
+            from rede.core.config import from_dict
             self.physics = from_dict(PhysicsConfig, self.physics, "physics")
         if not self.physics.time_step > 0 or self.physics.solver_iterations < 1:
             raise ConfigError(f"physics.time_step must be > 0 and physics.solver_iterations >= 1, "

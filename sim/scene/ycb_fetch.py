@@ -5,14 +5,14 @@ Each object is one archive, ``<base_url>/data/google/<id>_google_16k.tgz``, hold
 downloads the missing ones (:func:`download`: a byte progress bar, retries with exponential
 back-off on network errors and 5xx answers, an interrupted file resumed with an HTTP Range
 request from ``<out>/.partial/``), checks the archive's SHA-256 against the table shipped with
-this package (``sim/ycb_archives.json``; a mismatch is refused with one line naming the file;
+this package (``sim/scene/ycb_archives.json``; a mismatch is refused with one line naming the file;
 an object without a digest on record gets its digest logged, to be added to the table),
 extracts it safely (no absolute paths, no ``..``, no links; tarfile's ``filter="data"`` where
 the Python has it) into a temporary folder inside the output folder, checks the expected
 files and renames the object folder into place, so an interrupted or failed download never
 leaves a half object behind. It then writes ``objects.json`` (mass,
 YCB-Video id, ADD-S symmetry, ``T_g16k_to_ycbv``) from the table shipped with this package
-(``sim/ycbv_objects.json``), so :func:`sim.objects.load_objects` reads the folder directly.
+(``rede/core/ycbv_objects.json``, :mod:`rede.core.ycb`), so :func:`sim.scene.objects.load_objects` reads the folder directly.
 """
 from __future__ import annotations
 
@@ -30,8 +30,14 @@ from functools import lru_cache
 from importlib import resources
 from pathlib import Path, PurePosixPath
 
-from sim.errors import UserError
-from sim.objects import ObjectSetError, default_cache_dir, obj_material_files, write_text_atomic
+from rede.core.atomic import atomic_write_text
+from rede.core.errors import UserError
+from rede.core.ycb import ycbv_objects, ycbv_table
+from sim.scene.objects import (
+    ObjectSetError,
+    default_cache_dir,
+    obj_material_files,
+)
 
 log = logging.getLogger(__name__)
 
@@ -47,18 +53,10 @@ class FetchError(UserError):
 
 
 @lru_cache(maxsize=1)
-def ycbv_table() -> dict[str, dict]:
-    """Per YCB id (``"002_master_chef_can"``...): name, ycbv_obj_id, mass_kg,
-    symmetric_for_adds, T_g16k_to_ycbv (16 floats, row-major, metres)."""
-    text = resources.files("sim").joinpath("ycbv_objects.json").read_text()
-    return json.loads(text)
-
-
-@lru_cache(maxsize=1)
 def archive_digests() -> dict[str, str]:
     """{YCB id: SHA-256 hex digest of its google_16k archive} for the archives on record
-    (``sim/ycb_archives.json``; objects without one are checked by size only)."""
-    text = resources.files("sim").joinpath("ycb_archives.json").read_text()
+    (``sim/scene/ycb_archives.json``; objects without one are checked by size only)."""
+    text = resources.files("sim.scene").joinpath("ycb_archives.json").read_text()
     table = json.loads(text)
     return {k: v["sha256"] for k, v in table.get("archives", {}).items() if v.get("sha256")}
 
@@ -72,8 +70,7 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-YCBV_OBJECTS: tuple[str, ...] = tuple(sorted(ycbv_table(), key=lambda k: ycbv_table()[k]
-                                             ["ycbv_obj_id"]))
+YCBV_OBJECTS: tuple[str, ...] = ycbv_objects()
 
 
 def object_url(obj: str, base_url: str = YCB_BASE_URL) -> str:
@@ -146,7 +143,7 @@ def write_objects_json(out_dir: Path) -> Path:
     present = {k: table[k] for k in YCBV_OBJECTS if is_complete(Path(out_dir) / k)}
     path = Path(out_dir) / "objects.json"
     if present or path.exists():
-        write_text_atomic(path, json.dumps(present, indent=1) + "\n")
+        atomic_write_text(path, json.dumps(present, indent=1) + "\n")
     return path
 
 
@@ -167,7 +164,7 @@ def _fetch_one(obj: str, url: str, out_dir: Path, progress: bool, retries: int =
         try:
             if sha256 is None:
                 log.warning("%s: no SHA-256 on record for %s; it hashed to %s (add it to "
-                            "sim/ycb_archives.json)", obj, url, file_sha256(archive))
+                            "sim/scene/ycb_archives.json)", obj, url, file_sha256(archive))
             extracted = work / "extracted"
             safe_extract(archive, extracted, source=url)
             src = extracted / obj
@@ -192,7 +189,7 @@ class _Retry(Exception):
 
 def _attempt(url: str, part: Path, progress: bool, desc: str) -> None:
     """One request for ``url``, appended to ``part`` from its current size (HTTP Range)."""
-    from sim.logs import progress_bar
+    from rede.core.logs import progress_bar
     have = part.stat().st_size if part.exists() else 0
     req = urllib.request.Request(url, headers={"Range": f"bytes={have}-"} if have else {})
     try:

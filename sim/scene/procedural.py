@@ -24,7 +24,7 @@ from typing import Callable
 
 import numpy as np
 
-from sim.objects import ObjectSpec, _write_parts_obj, default_cache_dir
+from sim.scene.objects import ObjectSpec, _write_parts_obj, default_cache_dir
 
 VERSION = "v1"
 TEX_SIZE = 512

@@ -1,5 +1,5 @@
-"""What a settled scene is, shared by the physics (``sim.scene``), the renderer
-(``sim.render``), the data writer (``datagen``) and the grasp environment.
+"""What a settled scene is, shared by the physics (``sim.scene.builder``), the renderer
+(``sim.scene.render``), the data writer (``datagen``) and the grasp environment.
 
 A scene is a flat list of :class:`SceneItem`: every rigid thing that is simulated and/or drawn,
 each with its visual mesh, its scale and its world pose. World frame: metres, z up, the
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.objects import ObjectSpec
+from sim.scene.objects import ObjectSpec
 
 KINDS = ("object", "distractor", "support")
 

@@ -81,7 +81,7 @@ def bop_symmetries(vertices_mm: np.ndarray, symmetric: bool, tol_mm: float | Non
         if len(ref) > max_points else ref
     tree = cKDTree(ref)
 
-    from sim.objects import mesh_diameter
+    from rede.core.bop import mesh_diameter
     tol = float(tol_mm) if tol_mm is not None else DEFAULT_TOL * mesh_diameter(verts)
     loosest = tol * max(relax)
     centroid = verts.mean(0)
