@@ -15,10 +15,9 @@ import torch
 from timing import timed
 
 
-
-
 def _inputs(B: int, N: int, M: int, K: int, dtype, device, seed: int = 0):
     import roma
+
     from rede.geometry import transform_points
     g = torch.Generator().manual_seed(seed)
     half = torch.tensor([0.05, 0.03, 0.02], dtype=torch.float64)

@@ -32,8 +32,8 @@ def main(argv=None) -> int:
 
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     from sim.grasp.env import PickClutterEnv
-    from sim.grasp.runner import run_episode
     from sim.grasp.pose_sources import OraclePoseSource
+    from sim.grasp.runner import run_episode
 
     print(f"{'robot':7s} {'picks':>5s} {'success':>7s} {'picks/min':>9s} {'plan s':>7s} "
           f"{'exec s':>7s} {'render s':>8s} {'sim s':>6s} {'start s':>8s}")

@@ -23,8 +23,6 @@ import torch
 from timing import timed
 
 
-
-
 def _box_surface(n: int, g: torch.Generator, half: torch.Tensor):
     """n points uniformly on the faces of a box (area-weighted) and their outward normals."""
     area = torch.stack([half[1] * half[2], half[0] * half[2], half[0] * half[1]]).repeat(2)
@@ -39,6 +37,7 @@ def _box_surface(n: int, g: torch.Generator, half: torch.Tensor):
 
 def _inputs(B: int, N: int, M: int, dtype, device, seed: int = 0):
     import roma
+
     from rede.geometry import transform_points
     from rede.refiner import perturb_poses
     g = torch.Generator().manual_seed(seed)

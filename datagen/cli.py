@@ -2,8 +2,12 @@
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
 
 from rede.core.config import add_config_arguments, build_config
+
+if TYPE_CHECKING:
+    from datagen.generate import DatagenConfig
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

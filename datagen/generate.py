@@ -126,7 +126,7 @@ def _renderer(intr: CameraIntrinsics, cfg: RenderConfig):
 
 def _physics(cfg: PhysicsConfig) -> Bullet:
     """This process's DIRECT client for ``cfg``.  :func:`~sim.scene.builder.build_scene` resets it before
-    every drop, and a reset world settles bit-identically to a fresh one (tests/test_scene.py), so
+    every drop, and a reset world settles bit-identically to a fresh one (tests/sim/scene/test_scene.py), so
     reusing it only saves the connection, the support's URDF parse and the hull files (~15 % of
     a scene's physics time)."""
     return _held("physics", repr(cfg), lambda: Bullet(cfg))

@@ -113,7 +113,7 @@ class DemoConfig:
             self.grasp_objects = [str(n) for n in self.grasp_objects]
 
 
-#: ``--tiny``: a smoke run of every stage in about a minute (the settings of tests/test_demo.py).
+#: ``--tiny``: a smoke run of every stage in about a minute (the settings of tests/demos/test_demo.py).
 TINY = {"scenes": 1, "views": 2, "width": 320, "height": 240, "train_scenes": 2,
         "train_views": 2, "train_steps": 4, "batch_size": 4, "overlays": 2, "episodes": 1,
         "objects_per_episode": 2, "workers": 1,

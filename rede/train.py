@@ -564,23 +564,51 @@ def _amp(cfg: TrainConfig, device):
     return torch.float16, torch.amp.GradScaler("cuda")
 
 
-def _train(cfg: TrainConfig, data_root, split: str, out_dir: Path, progress: bool,
-           resume: bool, on_epoch_end, dist) -> dict:
+@dataclass
+class _Run:
+    """What a training run carries from step to step and epoch to epoch (built by
+    :func:`_open_run`)."""
+    cfg: TrainConfig
+    dist: object
+    net: object                 # the model, wrapped for DDP when distributed
+    model: object
+    optimizer: object
+    scaler: object | None
+    amp_dtype: object | None
+    settings: object            # rede.api.EstimatorSettings of the DOE in the loss
+    estimator: object           # rede.api.PoseEstimator for validation
+    symmetry: tuple             # (sym_T, sym_mask, off_T, off_mask): see symmetry_tables
+    loader: object
+    sampler: object
+    train_ds: object
+    val_ds: object | None
+    objects: object
+    local_batch: int
+    drop_last: bool
+    last_path: Path
+    best_path: Path
+    log: RunLog | None
+    start_epoch: int = 0
+    step: int = 0
+    history: list = field(default_factory=list)
+    best_metric: float | None = None
+
+
+def _open_run(cfg: TrainConfig, data_root, split: str, out_dir: Path, progress: bool,
+              resume: bool, dist) -> _Run:
+    """Data sets, model, optimiser and loader of a run; with ``resume``, their state from
+    ``out_dir/last.pt``. Writes ``out_dir/config.yaml`` (the main process)."""
     import torch
     import yaml
     from torch.utils.data import DataLoader
 
-    from rede.api import EstimatorSettings, PoseEstimator, predict_pose
-    from rede.checkpoint import load_checkpoint, save_checkpoint
-    from rede.core.bop import atomic_write_bytes
-    from rede.core.logs import progress_bar
+    from rede.api import EstimatorSettings, PoseEstimator
+    from rede.checkpoint import load_checkpoint
+    from rede.core.atomic import atomic_write_bytes
     from rede.data import worker_init_fn
     from rede.distributed import ShardSampler, unwrap
-    from rede.loss import rede_loss
     from rede.network import REDENet
 
-    main = dist.is_main
-    progress = progress and main
     last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
     state = None
     if resume and last_path.is_file():
@@ -601,7 +629,7 @@ def _train(cfg: TrainConfig, data_root, split: str, out_dir: Path, progress: boo
     if state is not None:
         check_resume_config(cfg, state["config"], last_path)
     amp_dtype, scaler = _amp(cfg, device)
-    if main:
+    if dist.is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(out_dir / "config.yaml",
                            yaml.safe_dump(to_dict(cfg), sort_keys=False).encode())
@@ -620,23 +648,14 @@ def _train(cfg: TrainConfig, data_root, split: str, out_dir: Path, progress: boo
         if scaler is not None and "grad_scaler" in (state.get("extra") or {}):
             scaler.load_state_dict(state["extra"]["grad_scaler"])
     val_hist = [h["val_add_s_auc"] for h in history if h.get("val_add_s_auc") is not None]
-    best_metric = max(val_hist) if val_hist else None
-
-    def forward(*args):
-        """The network under autocast; outputs back in float32 for the DOE and the loss."""
-        with torch.autocast(device.type, dtype=amp_dtype):
-            out = net(*args)
-        return {k: v.float() if v.is_floating_point() else v for k, v in out.items()}
 
     settings = EstimatorSettings(method="doe", temperature=cfg.temperature,
                                  n_residual_points=cfg.n_residual_points,
                                  n_model_points=cfg.n_residual_model_points, seed=cfg.seed,
                                  residual_grad=cfg.pose_weight_gradient)
     estimator = PoseEstimator(model, objects, cfg.data, settings, device)
-    sym_T, sym_mask = symmetry_tables(objects, device)
-    off_T, off_mask = offset_symmetry_tables(objects, device)
     log = RunLog(out_dir / "log.csv", start_epoch if state is not None else 0,
-                 cfg.tensorboard) if main else None
+                 cfg.tensorboard) if dist.is_main else None
     # one sampler for every run (a one-process run is rank 0 of 1): each epoch's order is
     # the shuffle a DataLoader would draw from epoch_seed(seed, epoch, 0), and the loader
     # (with persistent workers) is made once
@@ -650,138 +669,197 @@ def _train(cfg: TrainConfig, data_root, split: str, out_dir: Path, progress: boo
     if progress:
         procs = f", {dist.world_size} processes ({dist.backend})" if dist.enabled else ""
         logger.info(f"training on {len(train_ds)} samples of {train_ds.name}, {val_desc} "
-              f"({0 if val_ds is None else len(val_ds)} samples), {len(objects)} objects, "
-              f"device {device}{procs}, epochs {start_epoch + 1}..{cfg.epochs}")
-    config_dict = to_dict(cfg)
+                    f"({0 if val_ds is None else len(val_ds)} samples), {len(objects)} objects, "
+                    f"device {device}{procs}, epochs {start_epoch + 1}..{cfg.epochs}")
+    return _Run(cfg=cfg, dist=dist, net=net, model=model, optimizer=optimizer, scaler=scaler,
+                amp_dtype=amp_dtype, settings=settings, estimator=estimator,
+                symmetry=symmetry_tables(objects, device) + offset_symmetry_tables(objects, device),
+                loader=loader, sampler=sampler, train_ds=train_ds, val_ds=val_ds,
+                objects=objects, local_batch=local_batch, drop_last=drop_last,
+                last_path=last_path, best_path=best_path, log=log, start_epoch=start_epoch,
+                step=step, history=history, best_metric=max(val_hist) if val_hist else None)
 
-    def mean_over_processes(sums: dict, count: int) -> dict:
-        total = dist.all_reduce_sum([sums[k] for k in LOSS_KEYS])
-        n = count * dist.world_size
-        return {k: (v / n if n else float("nan")) for k, v in zip(LOSS_KEYS, total)}
 
-    try:
-        for epoch in range(start_epoch, cfg.epochs):
-            t0 = time.perf_counter()
-            torch.manual_seed(epoch_seed(cfg.seed, epoch, 2, dist.rank))
-            train_ds.set_epoch(epoch)
-            lr = learning_rate(cfg, epoch)
-            for group in optimizer.param_groups:
-                group["lr"] = lr
-            use_pose = cfg.loss.use_pose_loss and epoch >= cfg.pose_loss_start_epoch
-            loss_cfg = dataclasses.replace(cfg.loss, use_pose_loss=use_pose)
-            sampler.set_epoch(epoch)
-            doe_gen = torch.Generator(device).manual_seed(epoch_seed(cfg.seed, epoch, 1,
-                                                                     dist.rank))
-            n_steps = len(loader) if cfg.max_steps_per_epoch is None else \
-                min(len(loader), cfg.max_steps_per_epoch)
-            if dist.enabled and drop_last:   # padding must not add a step the 1-process run lacks
-                n_steps = min(n_steps, len(train_ds) // cfg.batch_size)
-            sums = {k: 0.0 for k in LOSS_KEYS}
+def _train_step(run: _Run, batch: dict, use_pose: bool, loss_cfg, doe_gen) -> dict | None:
+    """One optimiser step on ``batch``: network, DOE (when ``use_pose``), loss, backward
+    (through the grad scaler under AMP), clipping. -> the step's loss values, or None when
+    the loss was not finite and the step was skipped (in every process alike)."""
+    import torch
+
+    from rede.api import predict_pose
+    from rede.loss import rede_loss
+
+    cfg, dist, device = run.cfg, run.dist, run.dist.device
+    sym_T, sym_mask, off_T, off_mask = run.symmetry
+
+    def forward(*args):
+        """The network under autocast; outputs back in float32 for the DOE and the loss."""
+        with torch.autocast(device.type, dtype=run.amp_dtype):
+            out = run.net(*args)
+        return {k: v.float() if v.is_floating_point() else v for k, v in out.items()}
+
+    b = {k: v.to(device) for k, v in batch.items()}
+    out, est = predict_pose(forward if run.amp_dtype is not None else run.net,
+                            b["rgb"], b["points"], b["choose"],
+                            b["obj_index"], b["keypoints"] if use_pose else None,
+                            b["model_points"], run.settings, doe_gen)
+    T = None if sym_T is None else sym_T[b["obj_index"]]
+    M = None if sym_mask is None else sym_mask[b["obj_index"]]
+    off_sym = None if off_T is None else {
+        "points": b["points"], "keypoints": b["keypoints"],
+        "transforms": off_T[b["obj_index"]], "mask": off_mask[b["obj_index"]]}
+    losses = rede_loss(out["offsets"], b["kp_targets"],
+                       None if est is None else est.R,
+                       None if est is None else est.t, b["R"], b["t"],
+                       b["symmetric"], b["model_points"], loss_cfg, T, M,
+                       off_sym)
+    run.optimizer.zero_grad(set_to_none=True)
+    finite = torch.isfinite(losses["total"].detach())
+    if dist.enabled:        # skip a step in every process, or in none
+        finite = dist.all_true(bool(finite))
+    if not finite:          # (DDP accepts a forward without a backward)
+        return None
+    if run.scaler is not None:
+        run.scaler.scale(losses["total"]).backward()
+        run.scaler.unscale_(run.optimizer)
+    else:
+        losses["total"].backward()
+    if cfg.grad_clip is not None:
+        torch.nn.utils.clip_grad_norm_(run.model.parameters(), cfg.grad_clip)
+    if run.scaler is not None:
+        run.scaler.step(run.optimizer)
+        run.scaler.update()
+    else:
+        run.optimizer.step()
+    return {"loss": losses["total"].item(),
+            **{k: losses[k].item() for k in ("offset", "pose", "trans", "rot")}}
+
+
+def _mean_over_processes(dist, sums: dict, count: int) -> dict:
+    total = dist.all_reduce_sum([sums[k] for k in LOSS_KEYS])
+    n = count * dist.world_size
+    return {k: (v / n if n else float("nan")) for k, v in zip(LOSS_KEYS, total)}
+
+
+def _run_epoch(run: _Run, epoch: int, progress: bool) -> dict:
+    """The training steps of one epoch (a log row every ``log_every`` steps) -> the epoch's
+    row: mean losses, learning rate, skipped steps."""
+    import torch
+
+    from rede.core.logs import progress_bar
+
+    cfg, dist = run.cfg, run.dist
+    torch.manual_seed(epoch_seed(cfg.seed, epoch, 2, dist.rank))
+    run.train_ds.set_epoch(epoch)
+    lr = learning_rate(cfg, epoch)
+    for group in run.optimizer.param_groups:
+        group["lr"] = lr
+    use_pose = cfg.loss.use_pose_loss and epoch >= cfg.pose_loss_start_epoch
+    loss_cfg = dataclasses.replace(cfg.loss, use_pose_loss=use_pose)
+    run.sampler.set_epoch(epoch)
+    doe_gen = torch.Generator(dist.device).manual_seed(epoch_seed(cfg.seed, epoch, 1, dist.rank))
+    n_steps = len(run.loader) if cfg.max_steps_per_epoch is None else \
+        min(len(run.loader), cfg.max_steps_per_epoch)
+    if dist.enabled and run.drop_last:   # padding must not add a step the 1-process run lacks
+        n_steps = min(n_steps, len(run.train_ds) // cfg.batch_size)
+    sums = {k: 0.0 for k in LOSS_KEYS}
+    window = {k: 0.0 for k in sums}
+    done = skipped = in_window = 0
+    run.net.train()
+    bar = progress_bar(total=n_steps, desc=f"epoch {epoch + 1}/{cfg.epochs}",
+                       enabled=progress, leave=False)
+    for i, batch in enumerate(run.loader):
+        if i >= n_steps:
+            break
+        vals = _train_step(run, batch, use_pose, loss_cfg, doe_gen)
+        bar.update(1)
+        if vals is None:
+            skipped += 1
+            continue
+        run.step += 1
+        done += 1
+        in_window += 1
+        for k, v in vals.items():
+            sums[k] += v
+            window[k] += v
+        bar.set_postfix(loss=f"{sums['loss'] / done:.4f}")
+        if in_window == cfg.log_every:
+            means = _mean_over_processes(dist, window, in_window)
+            if run.log is not None:
+                run.log.write({"epoch": epoch, "step": run.step, "kind": "step", "lr": lr,
+                               "skipped": skipped, **means})
             window = {k: 0.0 for k in sums}
-            done = skipped = in_window = 0
-            net.train()
-            bar = progress_bar(total=n_steps, desc=f"epoch {epoch + 1}/{cfg.epochs}",
-                               enabled=progress, leave=False)
-            for i, batch in enumerate(loader):
-                if i >= n_steps:
-                    break
-                b = {k: v.to(device) for k, v in batch.items()}
-                out, est = predict_pose(forward if amp_dtype is not None else net,
-                                        b["rgb"], b["points"], b["choose"],
-                                        b["obj_index"], b["keypoints"] if use_pose else None,
-                                        b["model_points"], settings, doe_gen)
-                T = None if sym_T is None else sym_T[b["obj_index"]]
-                M = None if sym_mask is None else sym_mask[b["obj_index"]]
-                off_sym = None if off_T is None else {
-                    "points": b["points"], "keypoints": b["keypoints"],
-                    "transforms": off_T[b["obj_index"]], "mask": off_mask[b["obj_index"]]}
-                losses = rede_loss(out["offsets"], b["kp_targets"],
-                                   None if est is None else est.R,
-                                   None if est is None else est.t, b["R"], b["t"],
-                                   b["symmetric"], b["model_points"], loss_cfg, T, M,
-                                   off_sym)
-                optimizer.zero_grad(set_to_none=True)
-                finite = torch.isfinite(losses["total"].detach())
-                if dist.enabled:        # skip a step in every process, or in none
-                    finite = dist.all_true(bool(finite))
-                if not finite:          # (DDP accepts a forward without a backward)
-                    skipped += 1
-                    bar.update(1)
-                    continue
-                if scaler is not None:
-                    scaler.scale(losses["total"]).backward()
-                    scaler.unscale_(optimizer)
-                else:
-                    losses["total"].backward()
-                if cfg.grad_clip is not None:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                if scaler is not None:
-                    scaler.step(optimizer)
-                    scaler.update()
-                else:
-                    optimizer.step()
-                step += 1
-                done += 1
-                in_window += 1
-                vals = {"loss": losses["total"].item(),
-                        **{k: losses[k].item() for k in ("offset", "pose", "trans", "rot")}}
-                for k, v in vals.items():
-                    sums[k] += v
-                    window[k] += v
-                bar.update(1)
-                bar.set_postfix(loss=f"{sums['loss'] / done:.4f}")
-                if in_window == cfg.log_every:
-                    means = mean_over_processes(window, in_window)
-                    if log is not None:
-                        log.write({"epoch": epoch, "step": step, "kind": "step", "lr": lr,
-                                   "skipped": skipped, **means})
-                    window = {k: 0.0 for k in sums}
-                    in_window = 0
-            bar.close()
-            row = {"epoch": epoch, "step": step, "kind": "epoch", "lr": lr, "skipped": skipped,
-                   **mean_over_processes(sums, done)}
-            if val_ds is not None:
-                dist.broadcast_buffers(model)   # BatchNorm statistics of rank 0 everywhere
-                val = validate(estimator, val_ds, cfg.val_max_samples, local_batch,
-                               cfg.num_workers, False, dist)
-                row.update({f"val_{k}": val[k] for k in VAL_KEYS}, val_count=val["count"])
-            row["seconds"] = time.perf_counter() - t0
-            history.append(row)
-            metric = row.get("val_add_s_auc")
-            improved = metric is not None and (best_metric is None or metric > best_metric)
-            if improved:
-                best_metric = metric
-            if main:
-                log.write(row)
-                extra = {"grad_scaler": scaler.state_dict()} if scaler is not None else None
-                save_checkpoint(last_path, model, optimizer, epoch + 1, config_dict, objects,
-                                extra, step=step, history=history)
-                if improved:
-                    save_checkpoint(best_path, model, None, epoch + 1, config_dict, objects,
-                                    {"best_metric": "val_add_s_auc"}, step=step,
-                                    history=history)
-            dist.barrier()                      # the checkpoints are on disk for everyone
+            in_window = 0
+    bar.close()
+    return {"epoch": epoch, "step": run.step, "kind": "epoch", "lr": lr, "skipped": skipped,
+            **_mean_over_processes(dist, sums, done)}
+
+
+def _end_epoch(run: _Run, epoch: int, row: dict, t0: float) -> bool:
+    """Validation (into ``row``, with the epoch's seconds since ``t0``), the log row,
+    ``last.pt`` and, when validation improved, ``best.pt``. -> whether it improved."""
+    from rede.checkpoint import save_checkpoint
+
+    cfg, dist = run.cfg, run.dist
+    if run.val_ds is not None:
+        dist.broadcast_buffers(run.model)   # BatchNorm statistics of rank 0 everywhere
+        val = validate(run.estimator, run.val_ds, cfg.val_max_samples, run.local_batch,
+                       cfg.num_workers, False, dist)
+        row.update({f"val_{k}": val[k] for k in VAL_KEYS}, val_count=val["count"])
+    row["seconds"] = time.perf_counter() - t0
+    run.history.append(row)
+    metric = row.get("val_add_s_auc")
+    improved = metric is not None and (run.best_metric is None or metric > run.best_metric)
+    if improved:
+        run.best_metric = metric
+    if dist.is_main:
+        run.log.write(row)
+        config_dict = to_dict(cfg)
+        extra = {"grad_scaler": run.scaler.state_dict()} if run.scaler is not None else None
+        save_checkpoint(run.last_path, run.model, run.optimizer, epoch + 1, config_dict,
+                        run.objects, extra, step=run.step, history=run.history)
+        if improved:
+            save_checkpoint(run.best_path, run.model, None, epoch + 1, config_dict, run.objects,
+                            {"best_metric": "val_add_s_auc"}, step=run.step, history=run.history)
+    dist.barrier()                      # the checkpoints are on disk for everyone
+    return improved
+
+
+def _epoch_summary(row: dict, epoch: int, epochs: int) -> str:
+    """One line per epoch for the log: loss, learning rate and the validation figures."""
+    msg = f"epoch {epoch + 1}/{epochs}: loss {row['loss']:.4f} lr {row['lr']:.2e}"
+    if row.get("val_add_s_auc") is not None:
+        msg += (f", val ADD-S AUC {row['val_adds_auc']:.1f} ADD(-S) AUC "
+                f"{row['val_add_s_auc']:.1f} (floor {row['val_floor_add_s_auc']:.1f}) ADD-S<2cm "
+                f"{row['val_adds_below_2cm']:.1f}, rotation median "
+                f"{row['val_rot_median_deg']:.1f} deg, keypoint error "
+                f"{row['val_kp_err_mm']:.1f} mm, spread "
+                f"{row['val_kp_spread_ratio']:.2f}")
+    return msg + (f", {row['skipped']} non-finite steps skipped" if row["skipped"] else "")
+
+
+def _train(cfg: TrainConfig, data_root, split: str, out_dir: Path, progress: bool,
+           resume: bool, on_epoch_end, dist) -> dict:
+    progress = progress and dist.is_main
+    run = _open_run(cfg, data_root, split, out_dir, progress, resume, dist)
+    try:
+        for epoch in range(run.start_epoch, run.cfg.epochs):
+            t0 = time.perf_counter()
+            row = _run_epoch(run, epoch, progress)
+            _end_epoch(run, epoch, row, t0)
             if progress:
-                msg = f"epoch {epoch + 1}/{cfg.epochs}: loss {row['loss']:.4f} lr {lr:.2e}"
-                if metric is not None:
-                    msg += (f", val ADD-S AUC {row['val_adds_auc']:.1f} ADD(-S) AUC "
-                            f"{metric:.1f} (floor {row['val_floor_add_s_auc']:.1f}) ADD-S<2cm "
-                            f"{row['val_adds_below_2cm']:.1f}, rotation median "
-                            f"{row['val_rot_median_deg']:.1f} deg, keypoint error "
-                            f"{row['val_kp_err_mm']:.1f} mm, spread "
-                            f"{row['val_kp_spread_ratio']:.2f}")
-                logger.info(msg + (f", {skipped} non-finite steps skipped" if skipped else ""))
+                logger.info(_epoch_summary(row, epoch, run.cfg.epochs))
             if on_epoch_end is not None:
                 on_epoch_end(epoch, row)
     finally:
-        if log is not None:
-            log.close()
-    return {"history": history, "last": last_path,
-            "best": best_path if best_path.is_file() else None, "best_metric": best_metric,
-            "step": step, "epochs_run": cfg.epochs - start_epoch, "rank": dist.rank}
+        if run.log is not None:
+            run.log.close()
+    return {"history": run.history, "last": run.last_path,
+            "best": run.best_path if run.best_path.is_file() else None,
+            "best_metric": run.best_metric, "step": run.step,
+            "epochs_run": run.cfg.epochs - run.start_epoch, "rank": dist.rank}
 
 
-# --------------------------------------------------------------------------- CLI
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", dest="data_root", type=Path, required=True, action="append",
                    help="BOP data set folder (with models/ and the split); again for more "

@@ -6,7 +6,7 @@ import pytest
 # pyrender must render headless through EGL; set before anything imports it.
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-REPO = Path(__file__).resolve().parents[1]
+from tests import REPO
 
 
 def _ycb_dir() -> Path | None:
@@ -47,6 +47,6 @@ def one_thread():
 
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
-    """The tiny ray-cast BOP data set of tests/fixtures_rede.py, built once per test module."""
-    import fixtures_rede
+    """The tiny ray-cast BOP data set of tests/fixtures/rede.py, built once per test module."""
+    from tests.fixtures import rede as fixtures_rede
     return fixtures_rede.build(tmp_path_factory.mktemp("bop"))

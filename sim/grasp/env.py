@@ -33,7 +33,7 @@ Action (a dict)::
 Step: the target's grasp set is moved by the pose, invalid grasps are filtered where the scene
 is believed to be (:mod:`sim.grasp.task`), and so are those whose open finger pads hold none of the
 target's observed points; the best one is moved onto the observed target near its pads
-(:func:`sim.grasp.task.refine_grasp_offset`) and executed; reward 1 when the target and only it
+(:func:`sim.grasp.hand_checks.refine_grasp_offset`) and executed; reward 1 when the target and only it
 is held above the tray through the hold.  ``info``: ``outcome`` ("success" or one of
 :data:`sim.grasp.task.FAILURES`), ``success``, ``failure`` (None on success), ``adds`` (ADD-S of the
 given pose against the truth, metres; None for a grasp action or an invalid pose),
@@ -72,22 +72,15 @@ from gymnasium import spaces
 from rede.core.config import ConfigError, from_dict
 from rede.core.errors import UserError
 from rede.core.transforms import invert_rigid
+from sim.grasp.clouds import dilate, scene_cloud
 from sim.grasp.grasps import (
     GraspConfig,
     GraspSet,
     load_or_build_grasps,
     register_surface,
 )
-from sim.grasp.task import (
-    PickConfig,
-    PickTask,
-    dilate,
-    expand_suction_set,
-    pickable_poses,
-    prepare_grasp_sets,
-    resting_poses,
-    scene_cloud,
-)
+from sim.grasp.pickable import expand_suction_set, pickable_poses, prepare_grasp_sets, resting_poses
+from sim.grasp.task import PickConfig, PickTask
 from sim.scene.builder import SceneConfig
 from sim.scene.bullet import Bullet, pose_to_matrix
 from sim.scene.camera import CameraIntrinsics, look_at

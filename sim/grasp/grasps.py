@@ -41,7 +41,7 @@ import numpy as np
 import pybullet_data
 
 from rede.core.atomic import atomic_path, save_figure
-from rede.core.config import ConfigError, to_dict
+from rede.core.config import ConfigError, require, to_dict
 from sim.grasp.gripper import MAX_WIDTH, GripperGeometry, points_in_boxes
 from sim.grasp.suction import SuctionConfig, SuctionGeometry, sample_suction_grasps
 from sim.scene.bullet import Bullet, PhysicsConfig
@@ -112,19 +112,14 @@ class GraspConfig:
             self.suction = from_dict(SuctionConfig, self.suction, "suction")
         if self.effector not in EFFECTORS:
             raise ConfigError(f"effector must be one of {EFFECTORS}, got {self.effector!r}")
-        for name in ("n_candidates", "n_approaches", "max_simulated", "trials", "max_rest_poses"):
-            v = getattr(self, name)
-            if int(v) != v or v < 1:
-                raise ConfigError(f"{name} must be an integer >= 1, got {v!r}")
+        require(self, "count1", "n_candidates", "n_approaches", "max_simulated", "trials",
+                "max_rest_poses")
         if not 0 < self.min_width < self.max_width <= MAX_WIDTH:
             raise ConfigError(f"need 0 < min_width < max_width <= {MAX_WIDTH}, got "
                               f"{self.min_width!r}, {self.max_width!r}")
-        if not 0 < self.min_success <= 1:
-            raise ConfigError(f"min_success must be in (0, 1], got {self.min_success!r}")
-        for name in ("friction_coef", "pregrasp_distance", "lift_height", "close_force",
-                     "hand_speed"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        require(self, "fraction", "min_success")
+        require(self, "positive", "friction_coef", "pregrasp_distance", "lift_height", "close_force",
+                "hand_speed")
 
 
 @dataclass

@@ -191,24 +191,34 @@ class _Robot:
         m / ``rot_tol`` rad.  False when not there within ``max_steps`` steps (blocked, out
         of reach, or a path longer than ``max_steps`` steps at that speed)."""
         T_goal = np.asarray(T_world_tcp, float)
-        T0 = self.tcp_pose()
-        dt, dr = pose_error(T0, T_goal)
-        n = max(1, int(np.ceil(max(dt / (self.speed * self.dt), dr / (self.angular_speed * self.dt)))))
-        steps = 0
-        path, quats = interpolate_poses(T0, T_goal, n)
-        for T, q in zip(path[:max_steps], quats[:max_steps]):
-            self._command(T, q)
-            self._step()
-            steps += 1
+        steps, _, q_goal = self.follow_line(T_goal, max_steps)
         while steps < max_steps:
             e_t, e_r = pose_error(self.tcp_pose(), T_goal)
             if e_t <= tol and e_r <= rot_tol:
                 return True
-            self._command(T_goal, quats[-1])
+            self._command(T_goal, q_goal)
             self._step()
             steps += 1
         e_t, e_r = pose_error(self.tcp_pose(), T_goal)
         return e_t <= tol and e_r <= rot_tol
+
+    def follow_line(self, T_goal: np.ndarray, max_steps: int, stop=None) -> tuple[int, bool, np.ndarray]:
+        """Command the straight-line path (slerp in rotation) from the TCP to ``T_goal``
+        (4, 4) at the robot's speed, one waypoint per simulation step, for at most
+        ``max_steps`` steps; ``stop()`` is asked after each step and ends the motion when True.
+        -> (steps taken, whether ``stop`` ended it, the goal's quaternion x-y-z-w)."""
+        T0 = self.tcp_pose()
+        dt, dr = pose_error(T0, T_goal)
+        n = max(1, int(np.ceil(max(dt / (self.speed * self.dt), dr / (self.angular_speed * self.dt)))))
+        path, quats = interpolate_poses(T0, T_goal, n)
+        steps = 0
+        for T, q in zip(path[:max_steps], quats[:max_steps]):
+            self._command(T, q)
+            self._step()
+            steps += 1
+            if stop is not None and stop():
+                return steps, True, quats[-1]
+        return steps, False, quats[-1]
 
     def open(self, width: float = MAX_WIDTH) -> float:
         """Open the fingers to ``width`` apart (m); the width reached."""

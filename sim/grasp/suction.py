@@ -365,22 +365,14 @@ class FloatingSuctionCup(_Robot):
         first contact; True when it stopped within ``overtravel`` + ``tol`` of the goal."""
         if self.sealed is not None or self.cfg.overtravel <= 0:
             return super().move_tcp(T_world_tcp, max_steps, tol, rot_tol)
-        from sim.grasp.robot import interpolate_poses, pose_error
+        from sim.grasp.robot import pose_error
         goal = np.asarray(T_world_tcp, float)
         past = goal.copy()
         past[:3, 3] += goal[:3, 2] * self.cfg.overtravel
-        T0 = self.tcp_pose()
-        dt, dr = pose_error(T0, past)
-        n = max(1, int(np.ceil(max(dt / (self.speed * self.dt), dr / (self.angular_speed * self.dt)))))
-        path, quats = interpolate_poses(T0, past, n)
-        for k in range(min(max_steps, n)):
-            self._command(path[k], quats[k])
-            self._step()
-            if self._touching_anything():
-                here = self.tcp_pose()
-                pos, quat = matrix_to_pose(here)
-                self.client.changeConstraint(self.constraint, pos, quat, maxForce=self.max_force)
-                break
+        _, touched, _ = self.follow_line(past, max_steps, stop=self._touching_anything)
+        if touched:                                  # hold the cup where it met the surface
+            pos, quat = matrix_to_pose(self.tcp_pose())
+            self.client.changeConstraint(self.constraint, pos, quat, maxForce=self.max_force)
         e_t, e_r = pose_error(self.tcp_pose(), goal)
         return e_t <= self.cfg.overtravel + tol and e_r <= max(rot_tol, np.radians(5.0))
 

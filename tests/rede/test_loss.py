@@ -4,8 +4,14 @@ import pytest
 import roma
 import torch
 
-from rede.loss import (LossConfig, offset_loss, pose_terms, rede_loss, rotation_distance,
-                       symmetric_rotation_distance)
+from rede.loss import (
+    LossConfig,
+    offset_loss,
+    pose_terms,
+    rede_loss,
+    rotation_distance,
+    symmetric_rotation_distance,
+)
 
 
 def _rz(deg):

@@ -11,10 +11,20 @@ from rede.doe import kabsch
 from rede.geometry import transform_points
 from rede.metrics import add, adds, rotation_error_deg, translation_error
 from rede.network import NetworkConfig, REDENet
-from rede.refiner import (PoseRefiner, RefinerConfig, RefinerError, compose_pose,
-                          exact_residual, perturb_poses, quaternion_to_rotmat, refine,
-                          refine_iterations, refiner_distances, refiner_loss,
-                          train_refiner_step)
+from rede.refiner import (
+    PoseRefiner,
+    RefinerConfig,
+    RefinerError,
+    compose_pose,
+    exact_residual,
+    perturb_poses,
+    quaternion_to_rotmat,
+    refine,
+    refine_iterations,
+    refiner_distances,
+    refiner_loss,
+    train_refiner_step,
+)
 
 E = 8          # embedding channels of the synthetic scenes
 TINY = dict(point_dims=(32, 64), fusion_dim=128, global_dim=256, head_dims=(128, 64))

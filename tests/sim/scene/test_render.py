@@ -286,7 +286,7 @@ def test_pyrender_internals_that_sim_render_patches():
     from pyrender.shader_program import ShaderProgramCache
 
     def need(ok, what):
-        assert ok, (f"pyrender {pyrender.__version__}: {what} changed; sim/scene/render.py patches it "
+        assert ok, (f"pyrender {pyrender.__version__}: {what} changed; sim/scene/render_gl.py patches it "
                     f"(pin pyrender==0.1.45, or update sim/scene/render.py)")
 
     renderer_src = inspect.getsource(pr_renderer.Renderer)

@@ -21,8 +21,8 @@ from sim.scene.builder import (
 from sim.scene.bullet import Bullet, PhysicsConfig, urdf_visuals
 from sim.scene.hulls import read_parts
 from sim.scene.objects import ObjectSpec
+from tests import REPO
 
-REPO = Path(__file__).resolve().parents[1]
 NAMES = ["003_cracker_box", "004_sugar_box", "005_tomato_soup_can", "007_tuna_fish_can",
          "008_pudding_box", "009_gelatin_box", "010_potted_meat_can", "025_mug"]
 
@@ -207,7 +207,7 @@ def test_generate_scene_is_deterministic(objects, bullet, tmp_path):
     out = tmp_path / "poses.npy"
     code = (
         "import sys, numpy as np; sys.path.insert(0, sys.argv[1]); "
-        "from tests.test_scene import ycb_specs; from pathlib import Path; "
+        "from tests.sim.scene.test_scene import ycb_specs; from pathlib import Path; "
         "from sim.scene.builder import SceneConfig, generate_scene; "
         "s = generate_scene(ycb_specs(Path(sys.argv[2])), SceneConfig(objects_per_scene=(6, 8), distractors=(1, 2)), 11); "
         "np.save(sys.argv[3], np.stack([it.pose for it in s.items]))")

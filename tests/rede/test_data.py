@@ -2,7 +2,6 @@
 import shutil
 
 import cv2
-import fixtures_bop
 import numpy as np
 import pytest
 import torch
@@ -22,6 +21,7 @@ from rede.data import (
     square_box,
     worker_init_fn,
 )
+from tests.fixtures import bop as fixtures_bop
 
 CFG = DataConfig(num_points=128, crop_size=32, min_valid_points=20, n_model_points=200)
 

@@ -2,7 +2,6 @@
 import json
 import shutil
 
-import fixtures_rede
 import numpy as np
 import pytest
 
@@ -10,6 +9,7 @@ from rede.cli import main
 from rede.core import bop
 from rede.evaluate import evaluate, evenly_spaced
 from rede.plots import accuracy_curve, occlusion_accuracy
+from tests.fixtures import rede as fixtures_rede
 
 SPLIT = fixtures_rede.SPLIT
 

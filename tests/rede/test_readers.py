@@ -7,7 +7,6 @@ import sys
 from pathlib import Path
 
 import cv2
-import fixtures_rede
 import numpy as np
 import pytest
 import scipy.io
@@ -28,8 +27,9 @@ from rede.core.config import to_dict
 from rede.data import DataConfig, DataError, PoseDataset
 from rede.keypoints import load_object_table
 from rede.network import REDENet
+from tests import REPO
+from tests.fixtures import rede as fixtures_rede
 
-REPO = Path(__file__).resolve().parents[1]
 SPLIT = "test"
 SELECT = ("003_cracker_box", "005_tomato_soup_can")   # YCB-Video ids 2 and 4
 FIRST_SCENE = 48                                      # YCB-Video's test scenes are 48-59
@@ -313,9 +313,8 @@ def test_other_bop_layouts_give_the_same_samples(root, tmp_path, layout):
     """BlenderProc's train_pbr and BOP ycbv's train_real / test layouts read into the same
     samples (poses, masks, depth to its 0.1 mm steps, colour to JPG's error) as the data set
     they were converted from."""
-    import fixtures_formats
-
     from rede.data import BOPFrameSource
+    from tests.fixtures import formats as fixtures_formats
     src_split = fixtures_rede.SPLIT
     if layout == "blenderproc_pbr":
         dst, split = fixtures_formats.to_blenderproc_pbr(root, src_split, tmp_path), "train_pbr"
@@ -349,10 +348,9 @@ def test_other_bop_layouts_give_the_same_samples(root, tmp_path, layout):
 
 
 def test_train_and_eval_run_on_a_blenderproc_split(root, tmp_path, cache_dir):
-    import fixtures_formats
-
     from rede.evaluate import evaluate
     from rede.train import train
+    from tests.fixtures import formats as fixtures_formats
     dst = fixtures_formats.to_blenderproc_pbr(root, fixtures_rede.SPLIT, tmp_path / "bp")
     result = train(fixtures_rede.tiny_config(epochs=1), dst, "train_pbr", tmp_path / "run",
                    progress=False)
@@ -365,10 +363,9 @@ def test_train_and_eval_run_on_a_blenderproc_split(root, tmp_path, cache_dir):
 def test_one_run_trains_on_our_data_and_a_blenderproc_split(root, tmp_path, cache_dir, capsys):
     """--data A --data B:train_pbr: the samples of both, scenes kept apart, crop caches
     joined; a data set whose objects the first one lacks is refused."""
-    import fixtures_formats
-
     from rede.multi_data import SCENE_STRIDE, parse_data_sets
     from rede.train import build_datasets
+    from tests.fixtures import formats as fixtures_formats
     bp = fixtures_formats.to_blenderproc_pbr(root, fixtures_rede.SPLIT, tmp_path / "bp")
     assert parse_data_sets([root, f"{bp}:train_pbr"], "train") == [
         (root, "train"), (bp, "train_pbr")]

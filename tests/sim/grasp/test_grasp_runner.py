@@ -101,7 +101,9 @@ def test_assets_grasps_builds_and_lists(ycb_dir, cache_dir, tmp_path, capsys):
 
 def test_cli_choices_match_the_pose_sources():
     import argparse
-    from sim.grasp import pose_sources, runner as grasp_runner
+
+    from sim.grasp import pose_sources
+    from sim.grasp import runner as grasp_runner
     p = argparse.ArgumentParser()
     grasp_runner.add_arguments(p)
     acts = {a.dest: a for a in p._actions}

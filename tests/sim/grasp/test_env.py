@@ -110,7 +110,7 @@ def test_noisy_floor_points_do_not_block_a_low_grasp(env):
 
 def test_points_between_pads_counts_only_the_closing_region():
     from sim.grasp.gripper import GripperGeometry
-    from sim.grasp.task import points_between_pads
+    from sim.grasp.hand_checks import points_between_pads
     g = GripperGeometry()
     T = np.eye(4)
     T[:3, 3] = (0.1, 0.2, 0.3)
@@ -139,7 +139,7 @@ def test_local_grasp_refinement_moves_the_grasp_onto_the_observed_wall():
     """The observed wall is 1.5 mm behind where the estimate put it, more than half its
     thickness: only the camera-facing model surface pairs with the observed (front) points,
     so the grasp moves the full 1.5 mm, not 1.1 mm the other way onto the back face."""
-    from sim.grasp.task import refine_grasp_offset
+    from sim.grasp.hand_checks import refine_grasp_offset
     model, normals = _wall()
     camera = np.array([0.5, 0.0, -0.3])
     true_shift = np.array([-0.0015, 0.0, 0.0])

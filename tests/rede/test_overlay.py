@@ -3,7 +3,14 @@ import numpy as np
 import pytest
 import trimesh
 
-from rede.overlay import EST_COLOUR, TRUE_COLOUR, legend, pose_overlay, project, silhouette
+from rede.overlay import (
+    EST_COLOUR,
+    TRUE_COLOUR,
+    legend,
+    pose_overlay,
+    project,
+    silhouette,
+)
 
 K = np.array([[500.0, 0.0, 159.5], [0.0, 500.0, 119.5], [0.0, 0.0, 1.0]])
 SHAPE = (240, 320)

@@ -6,11 +6,11 @@ import torch
 import trimesh
 from scipy.spatial.transform import Rotation
 
-import fixtures_bop as fb
 from rede.geometry import transform_points
 from rede.icp import ICPError, estimate_normals, icp, plane_normals
 from rede.metrics import add
 from rede.refiner import perturb_poses
+from tests.fixtures import bop as fb
 
 #: A pose of the fixture box (6 x 4 x 9 cm) showing three of its faces to the camera.
 BOX_EULER_DEG = (35.0, -40.0, 20.0)

@@ -2,7 +2,6 @@ import numpy as np
 import pytest
 
 from rede.core.errors import UserError
-from rede.core.transforms import backproject_depth as backproject
 from rede.core.transforms import project
 from sim.scene.camera import (
     CameraConfig,
@@ -95,20 +94,6 @@ def test_sampling_is_deterministic():
     a = sample_camera_poses(np.random.default_rng(5), 4, np.zeros(3))
     b = sample_camera_poses(np.random.default_rng(5), 4, np.zeros(3))
     assert np.array_equal(a, b)
-
-
-def test_project_backproject_round_trip():
-    rng = np.random.default_rng(0)
-    K = CameraIntrinsics().scaled(64, 48).K
-    depth = rng.uniform(0.4, 1.5, (48, 64)).astype(np.float32)
-    depth[rng.random((48, 64)) < 0.2] = 0
-    mask = rng.random((48, 64)) < 0.7
-    pts = backproject(depth, K, mask)
-    v, u = np.nonzero((depth > 0) & mask)
-    assert pts.shape == (len(u), 3)
-    assert np.allclose(pts[:, 2], depth[v, u])
-    assert np.allclose(project(pts, K), np.stack([u, v], -1), atol=1e-6)
-    assert len(backproject(depth, K)) == int((depth > 0).sum())
 
 
 def test_opencv_to_opengl_flips_y_and_z():

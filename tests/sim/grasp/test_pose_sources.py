@@ -118,9 +118,8 @@ def test_make_pose_source_errors():
 
 
 def test_rede_source_maps_the_ycbv_frame_back_to_the_mesh_frame(tmp_path):
-    import fixtures_rede
-
     from sim.scene.objects import ObjectSpec
+    from tests.fixtures import rede as fixtures_rede
     root = fixtures_rede.build(tmp_path / "bop", n_scenes=1)
     ckpt = fixtures_rede.untrained_checkpoint(root, tmp_path / "tiny.pt")
     mesh_src = RedePoseSource(ckpt)
@@ -152,11 +151,11 @@ def test_rede_source_maps_the_ycbv_frame_back_to_the_mesh_frame(tmp_path):
 
 def test_rede_source_refuses_a_checkpoint_of_other_objects(tmp_path):
     """YCB ids on the procedural set (the same ids, other shapes) must not pass silently."""
-    import fixtures_rede
     import trimesh
-    from fixtures_bop import BOX_ID
 
     from sim.scene.objects import ObjectSpec
+    from tests.fixtures import rede as fixtures_rede
+    from tests.fixtures.bop import BOX_ID
     root = fixtures_rede.build(tmp_path / "bop", n_scenes=1)
     ckpt = fixtures_rede.untrained_checkpoint(root, tmp_path / "tiny.pt")
 

@@ -1,8 +1,6 @@
 """PoseEstimator: one batched pass per frame, skipped objects, input validation."""
 import warnings
 
-import fixtures_bop
-import fixtures_rede
 import numpy as np
 import pytest
 import torch
@@ -10,8 +8,10 @@ import torch
 from rede import metrics
 from rede.api import EstimatorSettings, InputError, PoseEstimator
 from rede.checkpoint import CheckpointError
-from rede.core import bop
 from rede.core.config import ConfigError
+from tests.fixtures import bop as fixtures_bop
+from tests.fixtures import rede as fixtures_rede
+from tests.fixtures.rede import load_frame
 
 
 @pytest.fixture(scope="module")
@@ -24,19 +24,6 @@ def ckpt(root, tmp_path_factory):
 @pytest.fixture(scope="module")
 def estimator(ckpt):
     return PoseEstimator.from_checkpoint(ckpt)
-
-
-def load_frame(root, scene_id=0, im_id=0):
-    sdir = bop.scene_dir(root, fixtures_rede.SPLIT, scene_id)
-    scene = bop.load_scene(root, fixtures_rede.SPLIT, scene_id)
-    anns = scene["gt"][im_id]
-    rgb = bop.load_rgb(bop.image_path(sdir, "rgb", im_id))
-    depth = bop.load_depth(bop.image_path(sdir, "depth", im_id),
-                           scene["camera"][im_id]["depth_scale"])
-    masks = {a.obj_id: bop.load_mask(bop.image_path(sdir, "mask_visib", im_id, g))
-             for g, a in enumerate(anns)}
-    poses = {a.obj_id: a.T_cam_model for a in anns}
-    return rgb, depth, scene["camera"][im_id]["K"], masks, poses
 
 
 def test_poses_for_valid_masks_in_one_forward_pass(root, estimator):

@@ -1,7 +1,6 @@
 """The training crop cache: each frame decoded once, samples drawn from the cached crops."""
 from __future__ import annotations
 
-import fixtures_bop
 import numpy as np
 import pytest
 import torch
@@ -15,6 +14,7 @@ from rede.data import (
     crop_and_sample,
     sample_cached_crop,
 )
+from tests.fixtures import bop as fixtures_bop
 
 CFG = DataConfig(num_points=128, crop_size=32, min_valid_points=20, n_model_points=200,
                  augment=False)

@@ -5,7 +5,6 @@ import importlib.util
 import io
 import json
 import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -13,8 +12,8 @@ import pytest
 
 from rede.core.config import ConfigError
 from rede.report import local_references, page, table
+from tests import REPO
 
-REPO = Path(__file__).resolve().parents[1]
 GRASP_OBJECTS = ("can_soup", "bottle", "l_block")
 
 

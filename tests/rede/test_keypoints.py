@@ -1,5 +1,4 @@
 """Keypoints, model samples and the cached per-object table."""
-import fixtures_bop
 import numpy as np
 import pytest
 import trimesh
@@ -7,6 +6,7 @@ from scipy.spatial import cKDTree
 
 from rede import keypoints as kp
 from rede.core import bop
+from tests.fixtures import bop as fixtures_bop
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,6 @@
 """rede eval --ablation: the five-row table for ground-truth and noisy masks, JSON, plot."""
 import json
 
-import fixtures_rede
 import numpy as np
 import pytest
 
@@ -10,6 +9,7 @@ from rede.cli import main
 from rede.evaluate import evaluate
 from rede.refiner import RefinerConfig
 from rede.train_refiner import RefinerTrainConfig, train_refiner
+from tests.fixtures import rede as fixtures_rede
 
 SPLIT = fixtures_rede.SPLIT
 N = 8

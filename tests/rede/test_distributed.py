@@ -6,9 +6,7 @@ import os
 import socket
 import subprocess
 import sys
-from pathlib import Path
 
-import fixtures_rede
 import numpy as np
 import pytest
 import torch
@@ -26,8 +24,9 @@ from rede.distributed import (
     process_group,
 )
 from rede.train import build_datasets, epoch_seed, local_batch_size, train, validate
+from tests import REPO
+from tests.fixtures import rede as fixtures_rede
 
-REPO = Path(__file__).resolve().parents[1]
 SPLIT = fixtures_rede.SPLIT
 
 

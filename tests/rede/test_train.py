@@ -3,7 +3,6 @@ import argparse
 import csv
 import dataclasses
 
-import fixtures_rede
 import numpy as np
 import pytest
 import torch
@@ -22,6 +21,8 @@ from rede.evaluate import evaluate
 from rede.keypoints import load_object_table
 from rede.network import NetworkConfig, REDENet
 from rede.train import SceneSubset, TrainConfig, learning_rate, split_scenes, train
+from tests import REPO
+from tests.fixtures import rede as fixtures_rede
 
 
 @pytest.fixture(scope="module")
@@ -141,8 +142,7 @@ def test_learning_rate_schedules():
 
 
 def test_yaml_preset_loads_with_nested_sections():
-    from pathlib import Path
-    cfg = build_config(TrainConfig, None, Path(__file__).parents[1] / "configs" / "rede_light.yaml")
+    cfg = build_config(TrainConfig, None, REPO / "configs" / "rede_light.yaml")
     assert cfg.network.preset == "light" and cfg.data.num_points == 256
     assert cfg.loss.beta == pytest.approx(0.1) and cfg.batch_size == 16 and cfg.num_workers == 2
 

@@ -3,12 +3,9 @@ import csv
 import dataclasses
 import json
 
-import fixtures_rede
 import numpy as np
 import pytest
 import torch
-from fixtures_bop import BOX_ID, CYL_ID
-from test_api import load_frame
 
 from rede import metrics
 from rede.api import PoseEstimator
@@ -20,6 +17,9 @@ from rede.data import BOPPoseDataset
 from rede.evaluate import evaluate
 from rede.refiner import PoseRefiner, RefinerConfig, perturb_poses
 from rede.train_refiner import RefinerTrainConfig, train_refiner
+from tests.fixtures import rede as fixtures_rede
+from tests.fixtures.bop import BOX_ID, CYL_ID
+from tests.fixtures.rede import load_frame
 
 SPLIT = fixtures_rede.SPLIT
 TINY_REFINER = dict(point_dims=(32, 64), fusion_dim=64, global_dim=128, head_dims=(64, 32))
