@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from rede.core import bop
+from rede.core.atomic import atomic_path
 from rede.core.errors import UserError
 from rede.core.png import write_png
 from sim.scene.objects import ObjectSpec
@@ -55,9 +56,8 @@ def write_models(root: Path, objects: list[ObjectSpec], frame: str = "mesh") -> 
                 image = visual.material.baseColorTexture
             if image is not None:
                 tex_name = f"obj_{spec.obj_id:06d}.png"
-                tmp = out / f".{tex_name}.tmp.png"
-                write_png(tmp, np.asarray(image.convert("RGB")))  # ~20x faster than Pillow's encoder
-                tmp.replace(out / tex_name)
+                with atomic_path(out / tex_name) as tmp:   # write_png: ~20x faster than Pillow's
+                    write_png(tmp, np.asarray(image.convert("RGB")))
                 uv = np.asarray(visual.uv, float)
             try:
                 colors = np.asarray(visual.to_color().vertex_colors)[:, :3]

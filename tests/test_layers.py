@@ -16,6 +16,11 @@ def _top_modules(statement: str) -> set[str]:
     return set(json.loads(out.stdout.strip().splitlines()[-1]))
 
 
+def test_import_rede_is_light():
+    mods = _top_modules("import rede")
+    assert not mods & (SIMULATORS | {"torch", "sim", "datagen"})
+
+
 def test_rede_api_loads_no_simulator():
     """``from rede.api import PoseEstimator`` on a user's robot needs neither PyBullet nor
     pyrender nor Gymnasium, nor any of sim / datagen."""
@@ -43,7 +48,7 @@ def test_import_sim_registers_the_env_without_pybullet():
 def test_public_surfaces_resolve():
     """Every name a package's ``__all__`` lists imports (the lazy surfaces included)."""
     import importlib
-    for pkg in ("sim.scene", "sim.grasp", "rede.core"):
+    for pkg in ("sim.scene", "sim.grasp", "rede.core", "rede", "datagen"):
         mod = importlib.import_module(pkg)
         for name in mod.__all__:
             assert getattr(mod, name) is not None, (pkg, name)

@@ -24,6 +24,16 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return np.asarray(points, np.float64) @ T[:3, :3].T + T[:3, 3]
 
 
+def translate(T: np.ndarray, local=None, world=None) -> np.ndarray:
+    """(4, 4) ``T`` moved by ``local`` (in its own frame) and/or ``world`` offsets (3,)."""
+    out = np.array(T, float)
+    if local is not None:
+        out[:3, 3] += out[:3, :3] @ np.asarray(local, float)
+    if world is not None:
+        out[:3, 3] += np.asarray(world, float)
+    return out
+
+
 def project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Camera-frame points (..., 3) -> pixel coordinates (..., 2) ``(u, v)`` under K (3, 3);
     points at z = 0 give inf / nan (no warning)."""

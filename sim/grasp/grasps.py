@@ -42,6 +42,7 @@ import pybullet_data
 
 from rede.core.atomic import atomic_path, save_figure
 from rede.core.config import ConfigError, require, to_dict
+from rede.core.transforms import translate
 from sim.grasp.gripper import MAX_WIDTH, GripperGeometry, points_in_boxes
 from sim.grasp.suction import SuctionConfig, SuctionGeometry, sample_suction_grasps
 from sim.scene.bullet import Bullet, PhysicsConfig
@@ -263,15 +264,6 @@ def filter_collision(grasps: np.ndarray, mesh, gripper: GripperGeometry | None =
 
 # ----------------------------------------------------------------------- simulation
 
-def _translate(T: np.ndarray, offset_local=None, offset_world=None) -> np.ndarray:
-    out = np.array(T, float)
-    if offset_local is not None:
-        out[:3, 3] += out[:3, :3] @ np.asarray(offset_local, float)
-    if offset_world is not None:
-        out[:3, 3] += np.asarray(offset_world, float)
-    return out
-
-
 OUTCOMES = ("lifted", "pregrasp_collision", "missed", "dropped_in_lift", "dropped_in_hold")
 
 
@@ -291,7 +283,7 @@ def grasp_outcome(bullet: Bullet, hand, body: int, T_world_grasp: np.ndarray,
     c = bullet.client
     T_grasp = np.asarray(T_world_grasp, float)
     z0 = bullet.positions([body])[0, 2]
-    hand.reset(_translate(T_grasp, offset_local=(0, 0, -cfg.pregrasp_distance)), MAX_WIDTH)
+    hand.reset(translate(T_grasp, local=(0, 0, -cfg.pregrasp_distance)), MAX_WIDTH)
     for other in (body, support):
         if other is not None and c.getClosestPoints(hand.body, other, 0.0):
             return "pregrasp_collision"
@@ -299,7 +291,7 @@ def grasp_outcome(bullet: Bullet, hand, body: int, T_world_grasp: np.ndarray,
     hand.move_tcp(T_grasp, max_steps=steps(cfg.pregrasp_distance))
     if hand.close(cfg.close_force) < 1e-3 or not all(hand.fingers_in_contact_with(body)):
         return "missed"
-    hand.move_tcp(_translate(T_grasp, offset_world=(0, 0, cfg.lift_height)),
+    hand.move_tcp(translate(T_grasp, world=(0, 0, cfg.lift_height)),
                   max_steps=steps(cfg.lift_height))
 
     def held() -> bool:

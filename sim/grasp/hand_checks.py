@@ -144,12 +144,3 @@ def rank_grasps(T_world_grasp: np.ndarray, scores: np.ndarray,
         keys.append(~np.asarray(supported, bool))
     return np.lexsort(tuple(keys))
 
-
-def translate(T: np.ndarray, local=None, world=None) -> np.ndarray:
-    """(4, 4) ``T`` moved by ``local`` (in its own frame) and/or ``world`` offsets (3,)."""
-    out = np.array(T, float)
-    if local is not None:
-        out[:3, 3] += out[:3, :3] @ np.asarray(local, float)
-    if world is not None:
-        out[:3, 3] += np.asarray(world, float)
-    return out

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rede.core.config import ConfigError, require
+from rede.core.transforms import translate
 from sim.grasp.clouds import body_box_points
 from sim.grasp.grasps import GraspSet
 from sim.grasp.gripper import MAX_WIDTH, GripperGeometry
@@ -46,7 +47,6 @@ from sim.grasp.hand_checks import (
     points_between_pads,
     rank_grasps,
     refine_grasp_offset,
-    translate,
 )
 from sim.scene.builder import SUPPORTS, SceneConfig, build_scene
 from sim.scene.bullet import Bullet
