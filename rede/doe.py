@@ -49,10 +49,9 @@ DEFAULT_TEMPERATURE = 0.002
 INFERENCE_TEMPERATURE = 0.0001
 METHODS = ("doe", "svd", "ransac")
 
-# Gradient regularisation of the SVD-based rotation (see _SpecialPolar): the factor
-# 1 / (s_i + s_j) becomes (s_i + s_j) / ((s_i + s_j)^2 + eps^2), eps = REL * s_1 + ABS.
-_POLAR_GRAD_REL_EPS = 1e-4
-_POLAR_GRAD_ABS_EPS = 1e-12
+#: Damping of the rotation's gradient where the fit is ill-conditioned (roma's
+#: ``gradient_eps``), relative to the largest singular value of the correlation matrix.
+POLAR_GRAD_REL_EPS = 1e-4
 
 
 class PoseEstimationError(UserError):
@@ -63,43 +62,20 @@ class PoseEstimationError(UserError):
 # Kabsch with safe gradients
 # --------------------------------------------------------------------------------------------
 
-class _SpecialPolar(torch.autograd.Function):
+def nearest_rotation(H: Tensor) -> Tensor:
     """The rotation closest to H: ``argmax_{R in SO(3)} <H, R>``, for H (..., 3, 3).
 
-    Forward: ``H = U S V^T`` (torch.linalg.svd), ``R = U diag(1, 1, d) V^T`` with
-    ``d = det(U) det(V)`` (reflection fix).  Backward, with the signed SVD ``U' = U diag(1,1,d)``,
-    ``s' = (s1, s2, d s3)`` and ``G = U'^T dL/dR V``::
-
-        dL/dH = U' M V^T,   M_ij = (G_ij - G_ji) / (s'_i + s'_j)
-
-    which only involves sums of singular values (never the differences that make the generic
-    SVD backward blow up on repeated singular values).  The sums vanish only for rank <= 1
-    inputs (coincident or collinear points, whose rotation about the line is undetermined);
-    there ``1 / x`` is replaced by ``x / (x^2 + eps^2)``, so gradients stay finite (the
-    undetermined directions get none).  For well-conditioned inputs the change is ~1e-8.
+    ``roma.special_procrustes`` (SVD with the reflection fix), whose backward involves only
+    sums of singular values, never the differences that make the generic SVD backward blow
+    up on repeated singular values; the sums vanish only for rank <= 1 inputs (coincident or
+    collinear points, whose rotation about the line is undetermined), where roma damps
+    ``1 / x`` to ``x / (x^2 + eps^2)`` so gradients stay finite. H is first divided by its
+    (detached) Frobenius norm: the rotation does not change, and ``eps`` =
+    :data:`POLAR_GRAD_REL_EPS` becomes relative to the input's scale.
     """
-
-    @staticmethod
-    def forward(ctx, H: Tensor) -> Tensor:
-        U, S, Vh = torch.linalg.svd(H)
-        d = torch.sign(torch.linalg.det(U) * torch.linalg.det(Vh))
-        d = torch.where(d == 0, torch.ones_like(d), d)
-        flip = torch.ones_like(S)
-        flip[..., 2] = d
-        U = U * flip.unsqueeze(-2)
-        S = S * flip
-        ctx.save_for_backward(U, S, Vh)
-        return U @ Vh
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, gR: Tensor) -> Tensor:
-        U, S, Vh = ctx.saved_tensors
-        G = U.transpose(-1, -2) @ gR @ Vh.transpose(-1, -2)
-        sums = S.unsqueeze(-1) + S.unsqueeze(-2)
-        eps = _POLAR_GRAD_REL_EPS * S[..., :1, None].abs() + _POLAR_GRAD_ABS_EPS
-        M = (G - G.transpose(-1, -2)) * (sums / (sums.square() + eps.square()))
-        return U @ M @ Vh
+    scale = H.detach().flatten(-2).norm(dim=-1).clamp_min(torch.finfo(H.dtype).tiny)
+    return roma.special_procrustes(H / scale[..., None, None], gradient_eps=POLAR_GRAD_REL_EPS,
+                                   method="svd")
 
 
 def kabsch(A: Tensor, B: Tensor, weights: Tensor | None = None) -> tuple[Tensor, Tensor]:
@@ -110,7 +86,7 @@ def kabsch(A: Tensor, B: Tensor, weights: Tensor | None = None) -> tuple[Tensor,
 
     Minimises ``sum_m w_m |R a_m + t - b_m|^2``.  Degenerate inputs give finite values and
     finite gradients: coincident or collinear points (an arbitrary but finite rotation in the
-    undetermined directions, see :class:`_SpecialPolar`), and all-zero weights (a row of
+    undetermined directions, see :func:`nearest_rotation`), and all-zero weights (a row of
     weights summing to 0 falls back to equal weights).  Cost: one batched 3x3 SVD.
     """
     if A.shape != B.shape or A.shape[-1] != 3:
@@ -125,7 +101,7 @@ def kabsch(A: Tensor, B: Tensor, weights: Tensor | None = None) -> tuple[Tensor,
     ca = (w.unsqueeze(-1) * A).sum(-2)
     cb = (w.unsqueeze(-1) * B).sum(-2)
     H = torch.einsum("...mi,...m,...mj->...ij", B - cb.unsqueeze(-2), w, A - ca.unsqueeze(-2))
-    R = _SpecialPolar.apply(H)
+    R = nearest_rotation(H)
     t = cb - (R @ ca.unsqueeze(-1)).squeeze(-1)
     return R, t
 
