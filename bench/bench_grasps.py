@@ -32,7 +32,8 @@ def main(argv=None) -> int:
     p.add_argument("--png-dir", type=Path, help="also draw each grasp set here")
     a = p.parse_args(argv)
 
-    from sim.grasp.grasps import GraspConfig, build_grasp_set, draw_grasps
+    from sim.grasp.grasp_plots import draw_grasps
+    from sim.grasp.grasps import GraspConfig, build_grasp_set
     from sim.grasp.robot import PandaArm
     from sim.scene.bullet import Bullet
     from sim.scene.objects import load_mesh, load_objects, select_objects

@@ -102,7 +102,8 @@ def _list(args) -> int:
 
 def _grasps(args) -> int:
     from rede.core.config import build_config, load_yaml
-    from sim.grasp.grasps import GraspConfig, build_grasp_sets, draw_grasps
+    from sim.grasp.grasp_plots import draw_grasps
+    from sim.grasp.grasps import GraspConfig, build_grasp_sets
     from sim.scene.objects import load_mesh, load_objects, select_objects
     section = None
     if args.config is not None and isinstance(load_yaml(args.config).get("grasps"), dict):

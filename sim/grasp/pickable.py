@@ -31,11 +31,11 @@ def expand_grasp_set(gs: GraspSet, mesh, n_angles: int, score_factor: float = 0.
                      ) -> GraspSet:
     """``gs`` plus its grasps turned about their closing axes to ``n_angles`` evenly spaced
     approaches (:func:`turn_about_closing_axis`) whose opened hand, swept back ``approach``
-    m, stays clear of ``mesh`` (:func:`sim.grasp.grasps.filter_collision`); the variants score
+    m, stays clear of ``mesh`` (:func:`sim.grasp.antipodal.filter_collision`); the variants score
     ``score_factor`` times their parent.  Verified grasps first."""
     if n_angles < 1 or not len(gs):
         return gs
-    from sim.grasp.grasps import filter_collision
+    from sim.grasp.antipodal import filter_collision
     angles = np.arange(1, n_angles) * (2 * np.pi / n_angles)
     T = turn_about_closing_axis(gs.T_obj_grasp, angles).reshape(-1, 4, 4)
     w = np.repeat(gs.widths, len(angles))
@@ -113,7 +113,7 @@ def cup_stops_short(T_obj_grasp: np.ndarray, spec: ObjectSpec, radius: float,
     points, from ``back`` m behind it; no hit counts as ``-back``."""
     import trimesh
 
-    from sim.grasp.grasps import cast_rays
+    from sim.grasp.antipodal import cast_rays
     from sim.scene.bullet import PhysicsConfig
     from sim.scene.hulls import load_hulls
     physics = physics or PhysicsConfig()
@@ -140,7 +140,8 @@ def expand_suction_set(gs: GraspSet, spec: ObjectSpec, cfg, score_factor: float 
     (its seals did not survive the lifts)."""
     import zlib
 
-    from sim.grasp.grasps import _dense_surface, filter_collision
+    from sim.grasp.antipodal import filter_collision
+    from sim.grasp.grasps import _dense_surface
     from sim.grasp.suction import SuctionGeometry, sample_suction_grasps
     from sim.scene.objects import load_mesh
     if cfg.candidates < 1 or not len(gs):

@@ -6,14 +6,13 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
+from sim.grasp.antipodal import filter_collision, sample_antipodal_grasps
+from sim.grasp.grasp_plots import draw_grasps
 from sim.grasp.grasps import (
     GraspConfig,
     GraspTrialWorld,
-    draw_grasps,
-    filter_collision,
     grasp_cache_path,
     load_or_build_grasps,
-    sample_antipodal_grasps,
     simulate_grasp,
 )
 from sim.scene.objects import ObjectSpec, load_mesh

@@ -93,7 +93,7 @@ def test_seal_grasps_on_a_box_face_its_faces_away_from_the_edges():
 
 
 def test_suction_geometry_leaves_the_sealed_face_clear():
-    from sim.grasp.grasps import filter_collision
+    from sim.grasp.antipodal import filter_collision
     mesh = trimesh.creation.box(extents=(0.06, 0.1, 0.16))
     T, _ = sample_suction_grasps(mesh, 200, np.random.default_rng(1), SuctionConfig())
     free = filter_collision(T, mesh, SuctionGeometry(), approach=0.1, margin=0.002)
