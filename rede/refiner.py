@@ -60,7 +60,7 @@ PRESETS: dict[str, dict] = {
 #: Scale of the rotation head's last-layer initial weights relative to nn.Linear's default,
 #: so that the untrained refiner outputs (almost) the identity rotation.  The translation head
 #: keeps the default scale: its output is in metres, and scaled down its gradients fall to
-#: the size of Adam's ``eps`` and it hardly learns (measured: no progress in 300 steps).
+#: the size of Adam's ``eps`` and it hardly learns.
 ROT_INIT_SCALE = 1e-2
 
 

@@ -14,7 +14,7 @@ __all__ = ["PickClutterEnv", "PickClutterConfig", "PickConfig", "PickTask", "Gra
            "GraspSet", "load_or_build_grasps", "build_grasp_sets", "FloatingHand", "PandaArm",
            "GripperGeometry", "make_pose_source", "OraclePoseSource", "RedePoseSource"]
 
-_WHERE = {"PickClutterEnv": "env", "PickClutterConfig": "env", "PickConfig": "task",
+_WHERE = {"PickClutterEnv": "env", "PickClutterConfig": "env_config", "PickConfig": "task",
           "PickTask": "task", "GraspConfig": "grasps", "GraspSet": "grasps",
           "load_or_build_grasps": "grasps", "build_grasp_sets": "grasps",
           "FloatingHand": "robot", "PandaArm": "robot", "GripperGeometry": "gripper",

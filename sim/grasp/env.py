@@ -62,17 +62,22 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, field
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
 from rede.core.config import ConfigError, from_dict
-from rede.core.errors import UserError
 from rede.core.transforms import invert_rigid
 from sim.grasp.clouds import dilate, scene_cloud
+from sim.grasp.env_config import (
+    PARK,
+    PARK_SUCTION,
+    ROBOT_EFFECTORS,
+    ZFAR,
+    InvalidActionError,
+    PickClutterConfig,
+)
 from sim.grasp.grasps import (
     GraspConfig,
     GraspSet,
@@ -80,9 +85,9 @@ from sim.grasp.grasps import (
     register_surface,
 )
 from sim.grasp.pickable import expand_suction_set, pickable_poses, prepare_grasp_sets, resting_poses
-from sim.grasp.task import PickConfig, PickTask
-from sim.scene.builder import SceneConfig
-from sim.scene.bullet import Bullet, pose_to_matrix
+from sim.grasp.task import PickTask
+from sim.grasp.views import _FixedCenter, overhead_camera, robot_items
+from sim.scene.bullet import Bullet
 from sim.scene.camera import CameraIntrinsics, look_at
 from sim.scene.objects import (
     load_objects,
@@ -91,104 +96,6 @@ from sim.scene.objects import (
     select_objects,
 )
 from sim.scene.scene_state import SceneItem, SceneState
-
-ENV_ID = "rede/PickClutter-v0"
-ROBOTS = ("hand", "arm", "suction", "auto")
-#: the end effectors each robot setting brings, in the order they are tried
-ROBOT_EFFECTORS = {"hand": ("jaw",), "arm": ("jaw",), "suction": ("suction",),
-                   "auto": ("jaw", "suction")}
-ZFAR = 20.0
-PARK = np.array([[1.0, 0, 0, 0], [0, -1.0, 0, 0], [0, 0, -1.0, 1.5], [0, 0, 0, 1.0]])
-PARK_SUCTION = PARK.copy()
-PARK_SUCTION[0, 3] = 0.6
-
-
-class InvalidActionError(UserError):
-    """An action does not have the structure of the action space; the message says how."""
-
-
-@dataclass
-class PickClutterConfig:
-    """Everything an episode of ``rede/PickClutter-v0`` depends on."""
-    objects: str | None = field(default=None, metadata={
-        "help": "object source: a folder, 'ycb' or 'procedural' (default: $REDE_YCB_DIR, "
-                "else procedural)"})
-    object_names: tuple[str, ...] | None = field(default=None, metadata={
-        "help": "only these objects of the source (ids or names)"})
-    objects_per_episode: tuple[int, int] = field(default=(5, 5), metadata={
-        "help": "inclusive range of objects dropped into the tray"})
-    robot: str = field(default="auto", metadata={
-        "help": "hand: floating Panda hand; arm: the full Panda arm; suction: a floating "
-                "suction cup; auto: the floating hand and cup, per pick the one whose grasp "
-                "set fits the target as it lies", "choices": ROBOTS})
-    width: int = field(default=320, metadata={"help": "image width, px"})
-    height: int = field(default=240, metadata={"help": "image height, px"})
-    camera_distance: tuple[float, float] = field(default=(0.85, 1.0), metadata={
-        "help": "camera distance range from the tray centre, m"})
-    camera_elevation: tuple[float, float] = field(default=(65.0, 89.0), metadata={
-        "help": "camera elevation range above the tray plane, degrees"})
-    camera_jitter: float = field(default=0.02, metadata={
-        "help": "std of the camera look-at point about the tray centre, m"})
-    min_visible_pixels: int = field(default=40, metadata={
-        "help": "an object with fewer visible pixels is not reported as visible"})
-    depth_noise: bool = field(default=False, metadata={
-        "help": "apply the depth-sensor noise model (sim.scene.noise) to the observed depth"})
-    shading: str = field(default="fast", metadata={
-        "help": "renderer shading: fast or pbr", "choices": ("fast", "pbr")})
-    max_steps: int | None = field(default=None, metadata={
-        "help": "step limit per episode (default: twice the most objects)"})
-    max_consecutive_failures: int = field(default=2, metadata={
-        "help": "failed picks in a row that end (truncate) the episode"})
-    view_distance: float = field(default=1.3, metadata={"help": "viewing camera distance, m"})
-    view_elevation: float = field(default=40.0, metadata={
-        "help": "viewing camera elevation, degrees"})
-    view_azimuth: float = field(default=-130.0, metadata={
-        "help": "viewing camera azimuth about world z, degrees"})
-    wall_clock_info: bool = field(default=False, metadata={
-        "help": "add wall-clock seconds to info['timing'] (then info is not deterministic)"})
-    object_filter: str = field(default="pickable", metadata={
-        "help": "which objects of the source are targets: all; graspable (a non-empty grasp "
-                "set of one of the robot's effectors); pickable (graspable from above by one "
-                "of them in at least min_pickable of their resting poses, weighted by "
-                "probability)", "choices": ("all", "graspable", "pickable")})
-    min_pickable: float = field(default=0.5, metadata={
-        "help": "the pickable filter's threshold, a fraction of resting-pose probability "
-                "(0.9 with robot=hand and clutter=false: the benchmark before suction)"})
-    clutter: bool = field(default=True, metadata={
-        "help": "objects that are not targets still go into the piles, as clutter (false: "
-                "piles hold targets only)"})
-    surface_points: int = field(default=3000, metadata={
-        "help": "model surface points for the ADD-S in info"})
-    scene: SceneConfig = field(default_factory=lambda: SceneConfig(drop_extent=(0.16, 0.16)))
-    grasp: GraspConfig = field(default_factory=GraspConfig)
-    pick: PickConfig = field(default_factory=PickConfig)
-
-    def __post_init__(self):
-        for name, cls in (("scene", SceneConfig), ("grasp", GraspConfig), ("pick", PickConfig)):
-            if isinstance(getattr(self, name), dict):
-                setattr(self, name, from_dict(cls, getattr(self, name), name))
-        if self.robot not in ROBOTS:
-            raise ConfigError(f"robot must be one of {ROBOTS}, got {self.robot!r}")
-        lo, hi = self.objects_per_episode
-        if not 1 <= int(lo) <= int(hi):
-            raise ConfigError(f"objects_per_episode must be (min, max) with 1 <= min <= max, "
-                              f"got {self.objects_per_episode!r}")
-        self.objects_per_episode = (int(lo), int(hi))
-        if self.width < 16 or self.height < 16:
-            raise ConfigError(f"image size must be at least 16 x 16, got {self.width} x {self.height}")
-        if self.max_steps is not None and self.max_steps < 1:
-            raise ConfigError(f"max_steps must be >= 1, got {self.max_steps!r}")
-        if self.object_filter not in ("all", "graspable", "pickable"):
-            raise ConfigError(f"object_filter must be all, graspable or pickable, got "
-                              f"{self.object_filter!r}")
-        if self.max_consecutive_failures < 1:
-            raise ConfigError(f"max_consecutive_failures must be >= 1, got "
-                              f"{self.max_consecutive_failures!r}")
-        if self.object_names is not None:
-            self.object_names = tuple(str(n) for n in self.object_names)
-        self.scene.objects_per_scene = self.objects_per_episode
-        self.scene.support = "tray"
-
 
 # ----------------------------------------------------------------------- helpers (pure)
 
@@ -222,51 +129,6 @@ def adds_distance(T_est: np.ndarray, T_true: np.ndarray, points: np.ndarray) -> 
     T_est, T_true = np.asarray(T_est, np.float64), np.asarray(T_true, np.float64)
     return float(adds(T_est[:3, :3], T_est[:3, 3], T_true[:3, :3], T_true[:3, 3],
                       np.asarray(points, np.float64)))
-
-
-def overhead_camera(rng: np.random.Generator, cfg: PickClutterConfig,
-                    target: np.ndarray) -> np.ndarray:
-    """(4, 4) T_world_cam looking down at ``target`` (3,) from the configured shell."""
-    dist = rng.uniform(*cfg.camera_distance)
-    elev = np.radians(rng.uniform(*cfg.camera_elevation))
-    azim = rng.uniform(0, 2 * np.pi)
-    look = np.asarray(target, float) + rng.normal(0.0, cfg.camera_jitter, 3) * (1, 1, 0)
-    eye = look + dist * np.array([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim),
-                                  np.sin(elev)])
-    return look_at(eye, look)
-
-
-def robot_items(client, body: int) -> list[SceneItem]:
-    """The visual meshes of a PyBullet ``body`` (a URDF robot) at their current world poses,
-    as scene items the renderer draws (kind "distractor")."""
-    items = []
-    for v in client.getVisualShapeData(body):
-        link, geom, scale, path = v[1], v[2], v[3], v[4].decode()
-        if not path or not Path(path).is_file():
-            continue
-        if link < 0:
-            pos, quat = client.getBasePositionAndOrientation(body)
-            info = client.getDynamicsInfo(body, -1)
-            T_link = pose_to_matrix(pos, quat) @ invert_rigid(pose_to_matrix(info[3], info[4]))
-        else:
-            s = client.getLinkState(body, link, computeForwardKinematics=1)
-            T_link = pose_to_matrix(s[4], s[5])
-        T = T_link @ pose_to_matrix(v[5], v[6])
-        rgba = tuple(float(c) for c in v[7])
-        items.append(SceneItem(kind="distractor", mesh_path=Path(path), pose=T,
-                               scale=tuple(float(s) for s in scale), rgba=rgba))
-    return items
-
-
-class _FixedCenter(SceneState):
-    """A scene whose lights and floor stay centred where the episode's pile started."""
-
-    def __init__(self, items, center):
-        super().__init__(items=items)
-        self._center = np.asarray(center, float)
-
-    def center(self) -> np.ndarray:
-        return self._center.copy()
 
 
 # ----------------------------------------------------------------------- the environment

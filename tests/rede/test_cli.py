@@ -55,7 +55,7 @@ def test_bad_config_file_is_one_line(tmp_path):
     ("rede.train.TrainConfig", {"lr": "fast"}, "lr", "float"),
     ("rede.train.TrainConfig", {"crop_cache": "yes"}, "crop_cache", "bool"),
     ("sim.scene.builder.SceneConfig", {"objects_per_scene": [2, "x"]}, "objects_per_scene", "tuple"),
-    ("sim.grasp.env.PickClutterConfig", {"grasp": {"suction": {"radius": "big"}}}, "radius",
+    ("sim.grasp.env_config.PickClutterConfig", {"grasp": {"suction": {"radius": "big"}}}, "radius",
      "float"),
 ])
 def test_yaml_values_are_type_checked(tmp_path, cls_path, data, key, expected):
