@@ -405,6 +405,7 @@ def grasp_episodes(cfg: DemoConfig, objects: ObjectChoice, names: list[str], ckp
     """``cfg.episodes`` episodes per pose source (the same seeds, so the same piles) ->
     {"reports": {source: rede grasp's report}, "json", "plots", "gif"}; the first REDE
     episode is recorded as a GIF."""
+    from rede.core.jsonio import write_json
     from sim.grasp.env import PickClutterConfig, PickClutterEnv
     from sim.grasp.grasps import build_grasp_sets
     from sim.grasp.pose_sources import make_pose_source
@@ -413,7 +414,6 @@ def grasp_episodes(cfg: DemoConfig, objects: ObjectChoice, names: list[str], ckp
         plot_adds,
         run_episode,
         summarize,
-        write_json,
         write_video,
     )
     from sim.scene.objects import load_objects, select_objects
@@ -451,7 +451,7 @@ def grasp_episodes(cfg: DemoConfig, objects: ObjectChoice, names: list[str], ckp
     plots = {name: plot_adds(rep, out_dir / f"grasp_{name}_adds.png")
              for name, rep in reports.items()}
     json_path = out_dir / "grasp.json"
-    write_json(reports, json_path)
+    write_json(json_path, reports, indent=2)
     gif = write_video(frames, out_dir / "episode_rede.gif", fps)
     print(f"    {len(frames)} frames of the first REDE episode -> {gif}", flush=True)
     return {"reports": reports, "json": json_path, "plots": plots, "gif": gif,
@@ -574,7 +574,8 @@ def run_demo(cfg: DemoConfig, command: str = "", shipped: Path = SHIPPED_YCB_MOD
     ``OUT/report/summary.json``."""
     import torch
 
-    from rede.evaluate import evaluate, write_json
+    from rede.core.jsonio import write_json
+    from rede.evaluate import evaluate
     from rede.train import resolve_device
     from sim.scene.objects import load_objects
 

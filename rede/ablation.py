@@ -83,7 +83,8 @@ def ablation(ckpt: str | Path, data_root: str | Path, split: str | None = None,
     ``ablation.png`` (bar plot of the mean rows) into ``plots_dir`` when given.
     """
     from rede.checkpoint import has_refiner, load_checkpoint
-    from rede.evaluate import evaluate, write_json
+    from rede.core.jsonio import write_json
+    from rede.evaluate import evaluate
 
     bad = [m for m in masks if m not in MASKS]
     if bad or not masks:

@@ -44,14 +44,13 @@ Data (``--format``):
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import time
 from pathlib import Path
 
 import numpy as np
 
 from rede.core.errors import UserError
+from rede.core.jsonio import write_json
 
 #: Per-sample arrays of a run, in this order in the JSON report.
 SAMPLE_KEYS = ("index", "scene_id", "im_id", "gt_id", "obj_id", "valid", "add", "adds",
@@ -487,30 +486,6 @@ def write_plots(samples: dict, occ_curves: dict, out_dir: str | Path) -> list[Pa
         curves[metric] = per
     return [plots.plot_accuracy_curves(curves, out_dir / "accuracy_threshold.png"),
             plots.plot_occlusion(occ_curves, out_dir / "occlusion.png")]
-
-
-def write_json(path: str | Path, report: dict) -> Path:
-    """Strict JSON (NaN / inf as null), written atomically."""
-    from rede.core.bop import atomic_write_bytes
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, (json.dumps(_json_safe(report), indent=1) + "\n").encode())
-    return path
-
-
-def _json_safe(obj):
-    if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, (np.generic,)):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
 
 
 # --------------------------------------------------------------------------- CLI

@@ -31,7 +31,7 @@ def test_rede_api_loads_no_simulator():
 
 @pytest.mark.parametrize("module", ["rede.core", "rede.core.bop", "rede.core.config", "rede.core.atomic",
                                     "rede.core.logs", "rede.core.ycb", "rede.core.transforms",
-                                    "rede.core.coco", "rede.core.png"])
+                                    "rede.core.coco", "rede.core.png", "rede.core.jsonio"])
 def test_core_imports_only_stdlib_numpy_yaml(module):
     mods = _top_modules(f"import {module}")
     third_party = {m for m in mods if m not in sys.stdlib_module_names and not m.startswith("_")}

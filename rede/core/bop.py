@@ -29,6 +29,7 @@ import numpy as np
 
 from rede.core.atomic import atomic_write_bytes
 from rede.core.errors import UserError
+from rede.core.jsonio import write_json
 from rede.core.png import write_png
 
 
@@ -48,7 +49,7 @@ class BOPFormatError(UserError):
 # --------------------------------------------------------------------------- small helpers
 def save_json(path: Path, obj) -> None:
     """BOP-style JSON (sorted int keys, compact lists), written atomically."""
-    atomic_write_bytes(Path(path), (json.dumps(_jsonable(obj), indent=1) + "\n").encode())
+    write_json(path, obj, indent=1, sort_key=_key)
 
 
 def load_json(path: Path, int_keys: bool = True):
@@ -65,20 +66,6 @@ def load_json(path: Path, int_keys: bool = True):
         except ValueError:
             pass
     return data
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in sorted(obj.items(), key=lambda kv: _key(kv[0]))}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return [_jsonable(v) for v in obj.tolist()]
-    if isinstance(obj, (np.floating,)):
-        return float(obj)
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    return obj
 
 
 def _key(k):

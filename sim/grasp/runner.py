@@ -20,13 +20,13 @@ PNG beside the JSON plots success against ADD-S.  ``--video`` saves the viewing 
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 
-from rede.core.atomic import atomic_path, atomic_write_bytes, save_figure
+from rede.core.atomic import atomic_path, save_figure
+from rede.core.jsonio import write_json
 
 ADDS_BINS_MM = (0.0, 5.0, 10.0, 20.0, 40.0, 80.0, float("inf"))
 
@@ -253,10 +253,6 @@ def format_report(rep: dict) -> str:
 
 # ----------------------------------------------------------------------- outputs
 
-def write_json(rep: dict, path: Path) -> None:
-    atomic_write_bytes(path, json.dumps(rep, indent=2).encode())
-
-
 def plot_adds(rep: dict, path: Path) -> Path:
     """Pick success rate per ADD-S bin of the pose acted on: bars for all picks (pick counts
     on them) and one curve per end effector."""
@@ -397,7 +393,7 @@ def run(args: argparse.Namespace) -> int:
                        "multi_start_options": ms_options}
     print(format_report(rep))
     if args.json is not None:
-        write_json(rep, args.json)
+        write_json(args.json, rep, indent=2)
         print(f"report: {args.json}")
     plot = args.plot or (args.json.with_name(args.json.stem + "_adds.png") if args.json else None)
     if plot is not None:
