@@ -56,9 +56,14 @@ class LossConfig:
     symmetric_offsets: bool = field(default=True, metadata={
         "help": "symmetric objects: offsets to the keypoints of the symmetry-equivalent pose "
                 "that the prediction is closest to (off: always the annotated pose's)"})
+    confidence_weight: float = field(default=0.0, metadata={
+        "help": "weight of the confidence loss: the error of the confidence-weighted "
+                "keypoints with the votes held fixed, so that it trains the confidences "
+                "alone to favour accurate votes (0: off; the confidences then learn only "
+                "through the pose loss)"})
 
     def __post_init__(self):
-        for name in ("alpha", "beta", "smooth_l1_beta"):
+        for name in ("alpha", "beta", "smooth_l1_beta", "confidence_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"LossConfig.{name} must be >= 0, got {getattr(self, name)}")
 
@@ -167,10 +172,29 @@ def pose_terms(R: Tensor, t: Tensor, R_gt: Tensor, t_gt: Tensor, symmetric: Tens
     return trans, rot
 
 
+def confidence_loss(points: Tensor, offsets: Tensor, conf: Tensor, kp_targets: Tensor,
+                    symmetric: Tensor) -> Tensor:
+    """Mean distance (metres) between the confidence-weighted keypoints and the true ones,
+    with the votes detached: its gradient reaches the confidences only, and favours the
+    points whose votes land nearest the truth.
+
+    points (B, N, 3), offsets / kp_targets (B, N, K, 3), conf (B, N, K) >= 0, symmetric (B,)
+    bool -> scalar. Symmetric samples are left out (their votes may rightly point at a
+    symmetry-equivalent keypoint set); 0 when every sample is symmetric.
+    """
+    votes = (points.unsqueeze(-2) + offsets).detach()                     # (B, N, K, 3)
+    truth = (points.unsqueeze(-2) + kp_targets.to(points.dtype)).mean(-3)  # (B, K, 3)
+    w = conf / conf.sum(-2, keepdim=True).clamp_min(torch.finfo(conf.dtype).tiny)
+    err = safe_norm((w.unsqueeze(-1) * votes).sum(-3) - truth)            # (B, K)
+    keep = ~symmetric.to(torch.bool)
+    return err[keep].mean() if bool(keep.any()) else err.new_zeros(())
+
+
 def rede_loss(offsets: Tensor, kp_targets: Tensor, R: Tensor | None, t: Tensor | None,
               R_gt: Tensor, t_gt: Tensor, symmetric: Tensor, model_points: Tensor,
               cfg: LossConfig | None = None, sym_transforms: Tensor | None = None,
-              sym_mask: Tensor | None = None, offset_symmetries: dict | None = None
+              sym_mask: Tensor | None = None, offset_symmetries: dict | None = None,
+              points: Tensor | None = None, conf: Tensor | None = None
               ) -> dict[str, Tensor]:
     """The REDE loss for a batch.
 
@@ -179,8 +203,10 @@ def rede_loss(offsets: Tensor, kp_targets: Tensor, R: Tensor | None, t: Tensor |
     (B, M, 3) model frame, metres; sym_transforms (B, S, 4, 4) / sym_mask (B, S): see
     :func:`pose_terms`; ``offset_symmetries``: {"points" (B, N, 3), "keypoints" (B, K, 3),
     "transforms" (B, S', 4, 4), "mask" (B, S')} for :func:`symmetric_offset_loss` (used when
-    ``cfg.symmetric_offsets``; None: the plain offset loss) -> dict of scalars ``total,
-    offset, pose, trans, rot`` (the last three batch means; zero when no pose is given).
+    ``cfg.symmetric_offsets``; None: the plain offset loss); ``points`` (B, N, 3) and
+    ``conf`` (B, N, K): for :func:`confidence_loss` (needed when ``cfg.confidence_weight >
+    0``) -> dict of scalars ``total, offset, pose, trans, rot, confidence`` (pose, trans,
+    rot: batch means, zero when no pose is given; confidence zero when off).
     """
     cfg = cfg or LossConfig()
     if (cfg.symmetric_offsets and offset_symmetries is not None
@@ -191,13 +217,21 @@ def rede_loss(offsets: Tensor, kp_targets: Tensor, R: Tensor | None, t: Tensor |
     else:
         off = offset_loss(offsets, kp_targets, cfg.smooth_l1_beta)
     zero = off.new_zeros(())
+    conf_term = zero
+    if cfg.confidence_weight > 0:
+        if points is None or conf is None:
+            raise ValueError("rede_loss: confidence_weight > 0 needs the points and the confidences")
+        conf_term = confidence_loss(points, offsets, conf, kp_targets, symmetric)
+    base = off + cfg.confidence_weight * conf_term
     if R is None or t is None:
         if cfg.use_pose_loss:
             raise ValueError("rede_loss: use_pose_loss is on but no pose (R, t) was given")
-        return {"total": off, "offset": off, "pose": zero, "trans": zero, "rot": zero}
+        return {"total": base, "offset": off, "pose": zero, "trans": zero, "rot": zero,
+                "confidence": conf_term}
     trans, rot = pose_terms(R, t, R_gt, t_gt, symmetric, model_points, cfg.alpha,
                             sym_transforms, sym_mask)
     trans, rot = trans.mean(), rot.mean()
     pose = trans + cfg.alpha * rot
-    total = off + cfg.beta * pose if cfg.use_pose_loss else off
-    return {"total": total, "offset": off, "pose": pose, "trans": trans, "rot": rot}
+    total = base + cfg.beta * pose if cfg.use_pose_loss else base
+    return {"total": total, "offset": off, "pose": pose, "trans": trans, "rot": rot,
+            "confidence": conf_term}

@@ -712,7 +712,7 @@ def _train_step(run: _Run, batch: dict, use_pose: bool, loss_cfg, doe_gen) -> di
                        None if est is None else est.R,
                        None if est is None else est.t, b["R"], b["t"],
                        b["symmetric"], b["model_points"], loss_cfg, T, M,
-                       off_sym)
+                       off_sym, points=b["points"], conf=out["conf"])
     run.optimizer.zero_grad(set_to_none=True)
     finite = torch.isfinite(losses["total"].detach())
     if dist.enabled:        # skip a step in every process, or in none

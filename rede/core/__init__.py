@@ -7,6 +7,7 @@ first use).
 - :mod:`rede.core.atomic`: write to a temporary name, then rename;
 - :mod:`rede.core.bop`: the BOP data set format, read and written (models, scene files,
   depth and mask PNGs; :mod:`rede.core.png` writes the PNGs);
+- :mod:`rede.core.jsonio`: strict JSON out of numpy-laden results, written atomically;
 - :mod:`rede.core.ycb`: the YCB-Video object table and the YCB folder layout;
 - :mod:`rede.core.transforms`: rigid transforms, projection and back-projection;
 - :mod:`rede.core.logs`: the logging set-up and progress bars.

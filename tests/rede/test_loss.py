@@ -216,3 +216,41 @@ def test_symmetric_offset_loss_takes_the_closest_equivalent_pose():
     only_id = torch.tensor([[True, False]] * B)
     torch.testing.assert_close(symmetric_offset_loss(offsets, pts, kps, R_gt, t_gt, T, only_id,
                                                      0.01), offset_loss(offsets, targets, 0.01))
+
+
+def test_confidence_loss_trains_only_the_confidences_towards_accurate_votes():
+    from rede.loss import confidence_loss
+    torch.manual_seed(0)
+    B, N, K = 2, 6, 3
+    points = torch.randn(B, N, 3)
+    truth = torch.randn(B, K, 3)
+    kp_targets = truth.unsqueeze(1) - points.unsqueeze(-2)        # exact votes everywhere
+    offsets = kp_targets.clone()
+    offsets[:, :3] += 0.05                                        # half the points vote 5 cm off
+    offsets.requires_grad_(True)
+    logits = torch.zeros(B, N, K, requires_grad=True)
+    conf = torch.sigmoid(logits)
+    loss = confidence_loss(points, offsets, conf, kp_targets, torch.zeros(B, dtype=torch.bool))
+    loss.backward()
+    assert offsets.grad is None or float(offsets.grad.abs().sum()) == 0.0   # votes detached
+    g = logits.grad
+    assert bool((g[:, :3] > 0).all()) and bool((g[:, 3:] < 0).all())   # descent favours good votes
+    assert float(loss) == pytest.approx(0.05 * 3 ** 0.5 / 2, rel=1e-5)
+
+
+def test_confidence_loss_skips_symmetric_samples_and_joins_the_total():
+    from rede.loss import LossConfig, confidence_loss, rede_loss
+    points = torch.zeros(1, 4, 3)
+    kp_targets = torch.ones(1, 4, 2, 3)
+    offsets = kp_targets + 0.1
+    conf = torch.full((1, 4, 2), 0.25)
+    assert float(confidence_loss(points, offsets, conf, kp_targets, torch.ones(1, dtype=torch.bool))) == 0.0
+    cfg = LossConfig(use_pose_loss=False, confidence_weight=2.0)
+    out = rede_loss(offsets, kp_targets, None, None, torch.eye(3)[None], torch.zeros(1, 3),
+                    torch.zeros(1, dtype=torch.bool), torch.zeros(1, 5, 3), cfg,
+                    points=points, conf=conf)
+    assert float(out["confidence"]) == pytest.approx(0.1 * 3 ** 0.5, rel=1e-5)
+    assert float(out["total"]) == pytest.approx(float(out["offset"] + 2.0 * out["confidence"]))
+    with pytest.raises(ValueError, match="confidence"):
+        rede_loss(offsets, kp_targets, None, None, torch.eye(3)[None], torch.zeros(1, 3),
+                  torch.zeros(1, dtype=torch.bool), torch.zeros(1, 5, 3), cfg)
