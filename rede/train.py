@@ -475,17 +475,39 @@ def check_resume_config(cfg: TrainConfig, stored: dict, path: Path,
     """ConfigError naming the fields where ``cfg`` differs from a checkpoint's config.
 
     ``options_cls``: the stage's scalar options, whose defaults fill options added since the
-    checkpoint was written; ``resumable``: the fields that may differ.
+    checkpoint was written; ``resumable``: the fields that may differ. An option added to a
+    nested section (``loss``, ``network``, ``data``) since then takes its value in ``cfg``
+    when that value is the option's default, so that a new option that is off leaves old
+    runs resumable.
     """
     now = to_dict(cfg)
     # options added since the checkpoint was written take their defaults
     stored = {**{k: v for k, v in to_dict(options_cls()).items() if k not in stored}, **stored}
+    stored = {k: _fill_new_defaults(v, now.get(k), getattr(cfg, k, None)) for k, v in stored.items()}
     diff = sorted(k for k in set(now) | set(stored)
                   if k not in resumable and now.get(k) != stored.get(k))
     if diff:
         raise ConfigError(f"--resume: the configuration differs from {path} in {diff}; "
                           f"resume with the stored one (only {list(resumable)} "
                           f"may change) or train into another folder")
+
+
+def _fill_new_defaults(stored, now, section):
+    """``stored`` (a section dict of a checkpoint's config) with the fields it lacks taken
+    from ``now`` where they equal the default of ``section``'s dataclass field."""
+    if not (isinstance(stored, dict) and isinstance(now, dict) and dataclasses.is_dataclass(section)):
+        return stored
+    defaults = to_dict(type(section)()) if _constructible(type(section)) else {}
+    extra = {k: v for k, v in now.items() if k not in stored and k in defaults and defaults[k] == v}
+    return {**stored, **extra}
+
+
+def _constructible(cls) -> bool:
+    try:
+        cls()
+    except Exception:  # noqa: BLE001 - a section without defaults for every field
+        return False
+    return True
 
 
 def validate(estimator, val_ds, max_samples: int, batch_size: int, num_workers: int,

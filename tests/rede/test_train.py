@@ -245,3 +245,20 @@ def test_cli_trains_from_a_yaml_config_with_overrides(root, tmp_path):
     # a changed non-resumable option is refused on --resume
     assert main(["train", "--data", str(root), "--split", fixtures_rede.SPLIT, "--out", str(out),
                  "--resume", "--lr", "0.01", "--quiet"]) == 2
+
+
+def test_resume_accepts_a_section_option_added_since_when_it_is_off():
+    """A checkpoint written before ``loss.confidence_weight`` existed resumes while the option
+    keeps its default (off), and is refused when the option is switched on."""
+    import dataclasses
+
+    from rede.core.config import ConfigError, to_dict
+    from rede.train import TrainConfig, check_resume_config
+
+    cfg = TrainConfig()
+    stored = to_dict(cfg)
+    del stored["loss"]["confidence_weight"]          # as an older checkpoint has it
+    check_resume_config(cfg, stored, REPO / "run" / "last.pt")
+    on = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, confidence_weight=1.0))
+    with pytest.raises(ConfigError, match="loss"):
+        check_resume_config(on, stored, REPO / "run" / "last.pt")
