@@ -164,6 +164,9 @@ class TrainOptions:
     datasets: Optional[list[str]] = field(default=None, metadata={
         "help": "more BOP data sets trained on together with --data: DIR or DIR:SPLIT each "
                 "(rede.multi_data; the first data set's models serve all)"})
+    init_from: Optional[str] = field(default=None, metadata={
+        "help": "start a new run from this checkpoint's network weights (same objects and "
+                "network; a fresh optimiser and schedule), e.g. to fine-tune with another loss"})
     device: str = field(default="auto", metadata={"help": "cpu, cuda or auto"})
     max_steps_per_epoch: Optional[int] = field(default=None, metadata={
         "help": "stop each epoch after this many steps (None: whole split)"})
@@ -660,6 +663,8 @@ def _open_run(cfg: TrainConfig, data_root, split: str, out_dir: Path, progress: 
     model = REDENet(cfg.network).to(device)
     if state is not None:
         model.load_state_dict(state["model"])
+    elif cfg.init_from is not None:
+        _init_weights(model, cfg.init_from, objects)
     net = dist.wrap(model, cfg.sync_batchnorm)     # model itself in one process
     model = unwrap(net)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -700,6 +705,23 @@ def _open_run(cfg: TrainConfig, data_root, split: str, out_dir: Path, progress: 
                 objects=objects, local_batch=local_batch, drop_last=drop_last,
                 last_path=last_path, best_path=best_path, log=log, start_epoch=start_epoch,
                 step=step, history=history, best_metric=max(val_hist) if val_hist else None)
+
+
+def _init_weights(model, path, objects) -> None:
+    """Load the network weights of the checkpoint ``path`` into ``model``; UserError naming
+    the file when its objects or network shape differ from this run's."""
+    from rede.checkpoint import load_checkpoint
+
+    state = load_checkpoint(path)
+    theirs = sorted(int(i) for i in state["objects"])
+    if theirs != sorted(int(i) for i in objects.obj_ids):
+        raise UserError(f"--init-from {path}: its objects {theirs} differ from this run's "
+                        f"{[int(i) for i in objects.obj_ids]}")
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as e:
+        raise UserError(f"--init-from {path}: its network does not fit this run's "
+                        f"configuration ({str(e).splitlines()[0]})") from None
 
 
 def _train_step(run: _Run, batch: dict, use_pose: bool, loss_cfg, doe_gen) -> dict | None:

@@ -262,3 +262,26 @@ def test_resume_accepts_a_section_option_added_since_when_it_is_off():
     on = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, confidence_weight=1.0))
     with pytest.raises(ConfigError, match="loss"):
         check_resume_config(on, stored, REPO / "run" / "last.pt")
+
+
+def test_init_from_starts_a_new_run_from_a_checkpoints_weights(trained, root, tmp_path):
+    """--init-from: the new run's first weights are the checkpoint's (a fresh optimiser and
+    log); a checkpoint of other objects or another network shape is refused by name."""
+    import dataclasses
+
+    import torch
+
+    from rede.checkpoint import load_checkpoint
+    from rede.core.errors import UserError
+
+    src = trained[1]["last"]
+    cfg = fixtures_rede.tiny_config(epochs=1, max_steps_per_epoch=1, init_from=str(src),
+                                    lr=1e-12, lr_min=1e-12)
+    out = train(cfg, root, fixtures_rede.SPLIT, tmp_path / "ft", progress=False)
+    a, b = load_checkpoint(src)["model"], load_checkpoint(out["last"])["model"]
+    same = [torch.allclose(a[k], b[k], atol=1e-8) for k in a
+            if a[k].is_floating_point() and "running" not in k]
+    assert all(same) and load_checkpoint(out["last"])["epoch"] == 1
+    wide = dataclasses.replace(cfg, network=dataclasses.replace(cfg.network, head_dims=(24,)))
+    with pytest.raises(UserError, match="init-from"):
+        train(wide, root, fixtures_rede.SPLIT, tmp_path / "bad", progress=False)
