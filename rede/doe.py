@@ -52,6 +52,9 @@ METHODS = ("doe", "svd", "ransac")
 #: Damping of the rotation's gradient where the fit is ill-conditioned (roma's
 #: ``gradient_eps``), relative to the largest singular value of the correlation matrix.
 POLAR_GRAD_REL_EPS = 1e-4
+#: Added to the correlation matrix's norm before scaling it (metres^2; typical norms are
+#: 1e-4 to 1e-2): bounds the gradient where the keypoints collapse.
+POLAR_GRAD_ABS_SCALE = 1e-8
 
 
 class PoseEstimationError(UserError):
@@ -70,10 +73,12 @@ def nearest_rotation(H: Tensor) -> Tensor:
     up on repeated singular values; the sums vanish only for rank <= 1 inputs (coincident or
     collinear points, whose rotation about the line is undetermined), where roma damps
     ``1 / x`` to ``x / (x^2 + eps^2)`` so gradients stay finite. H is first divided by its
-    (detached) Frobenius norm: the rotation does not change, and ``eps`` =
-    :data:`POLAR_GRAD_REL_EPS` becomes relative to the input's scale.
+    (detached) Frobenius norm plus :data:`POLAR_GRAD_ABS_SCALE`: the rotation does not
+    change, ``eps`` = :data:`POLAR_GRAD_REL_EPS` becomes relative to the input's scale, and
+    for a vanishing H (keypoints that collapse onto a point) the gradient stays bounded by
+    about ``1 / (2 eps POLAR_GRAD_ABS_SCALE)`` instead of growing as ``1 / |H|``.
     """
-    scale = H.detach().flatten(-2).norm(dim=-1).clamp_min(torch.finfo(H.dtype).tiny)
+    scale = H.detach().flatten(-2).norm(dim=-1) + POLAR_GRAD_ABS_SCALE
     return roma.special_procrustes(H / scale[..., None, None], gradient_eps=POLAR_GRAD_REL_EPS,
                                    method="svd")
 

@@ -356,3 +356,17 @@ def test_residuals_without_gradient_hold_the_weights_fixed(box):
     loss = (Rm - R).square().sum() + (tm - t).square().sum()
     torch.testing.assert_close(grads[1], torch.autograd.grad(loss, offsets)[0])
     assert not torch.allclose(grads[0], grads[1])
+
+
+@pytest.mark.parametrize("spread", [0.0, 1e-12, 1e-20])
+def test_kabsch_gradient_stays_bounded_when_the_points_collapse(spread):
+    """Keypoints that (nearly) coincide: a finite, bounded gradient (a gradient that grows as
+    1 / |H| poisons the weights through the optimiser)."""
+    from rede.doe import kabsch
+    g = torch.Generator().manual_seed(0)
+    A = torch.randn(4, 3, 3, generator=g)
+    B = (torch.randn(4, 1, 3, generator=g) + spread * torch.randn(4, 3, 3, generator=g)
+         ).requires_grad_(True)
+    R, t = kabsch(A, B)
+    (R.sum() + t.sum()).backward()
+    assert torch.isfinite(B.grad).all() and float(B.grad.abs().max()) < 1e13
