@@ -42,6 +42,10 @@ from torch import Tensor
 from rede.geometry import nearest_neighbors, safe_norm
 
 
+#: Added to the confidences' sum in :func:`confidence_loss` (bounds its gradient).
+CONFIDENCE_EPS = 1e-4
+
+
 @dataclass
 class LossConfig:
     """Weights of the REDE loss."""
@@ -184,7 +188,9 @@ def confidence_loss(points: Tensor, offsets: Tensor, conf: Tensor, kp_targets: T
     """
     votes = (points.unsqueeze(-2) + offsets).detach()                     # (B, N, K, 3)
     truth = (points.unsqueeze(-2) + kp_targets.to(points.dtype)).mean(-3)  # (B, K, 3)
-    w = conf / conf.sum(-2, keepdim=True).clamp_min(torch.finfo(conf.dtype).tiny)
+    # the network's confidences already sum to about 1 over the points; the added 1e-4 keeps
+    # the gradient bounded where they all vanish (saturated sigmoids)
+    w = conf / (conf.sum(-2, keepdim=True) + CONFIDENCE_EPS)
     err = safe_norm((w.unsqueeze(-1) * votes).sum(-3) - truth)            # (B, K)
     keep = ~symmetric.to(torch.bool)
     return err[keep].mean() if bool(keep.any()) else err.new_zeros(())

@@ -769,7 +769,15 @@ def _train_step(run: _Run, batch: dict, use_pose: bool, loss_cfg, doe_gen) -> di
     else:
         losses["total"].backward()
     if cfg.grad_clip is not None:
-        torch.nn.utils.clip_grad_norm_(run.model.parameters(), cfg.grad_clip)
+        norm = torch.nn.utils.clip_grad_norm_(run.model.parameters(), cfg.grad_clip)
+        finite = bool(torch.isfinite(norm))
+        if dist.enabled:
+            finite = dist.all_true(finite)
+        if not finite:      # a finite loss with a non-finite gradient: skip, keep the weights
+            run.optimizer.zero_grad(set_to_none=True)
+            if run.scaler is not None:
+                run.scaler.update()
+            return None
     if run.scaler is not None:
         run.scaler.step(run.optimizer)
         run.scaler.update()

@@ -1,9 +1,9 @@
 # Fine-tune of the shipped YCB run with the confidence loss (docs/learning.md, arm H):
-# the recipe's run as stored in its config.yaml, plus loss.confidence_weight 1.0, 3 epochs
+# the recipe's run as stored in its config.yaml, plus loss.confidence_weight 1.0, 2 epochs
 # with the pose loss throughout, the learning rate restarted at 2e-4.
 #   rede train --data data/ycb_sim --split train --out runs/ycb_sim_conf \
 #       --config configs/ycb_sim/finetune_confidence.yaml --threads 1
-epochs: 3
+epochs: 2
 batch_size: 16
 lr: 0.0002
 weight_decay: 0.0
