@@ -1,4 +1,4 @@
-epochs: 16
+epochs: 24
 batch_size: 16
 lr: 0.001
 weight_decay: 0.0
