@@ -72,7 +72,7 @@ LR_SCHEDULES = ("cosine", "step", "constant")
 #: Fields that may differ between a run and its ``--resume``.
 RESUMABLE_CHANGES = ("epochs", "num_workers", "device", "log_every", "tensorboard",
                      "dist_backend", "amp", "amp_dtype", "sync_batchnorm", "crop_cache",
-                     "crop_cache_dir")
+                     "crop_cache_dir", "init_from")  # init_from: only read when a run starts
 LOG_FIELDS = ("epoch", "step", "kind", "lr", "loss", "offset", "pose", "trans", "rot",
               "skipped", "val_adds_auc", "val_add_s_auc", "val_adds_below_2cm",
               "val_add_s_below_01d", "val_rot_median_deg", "val_rot_p90_deg", "val_kp_err_mm",

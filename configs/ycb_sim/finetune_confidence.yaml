@@ -2,7 +2,8 @@
 # the recipe's run as stored in its config.yaml, plus loss.confidence_weight 1.0, 2 epochs
 # with the pose loss throughout, the learning rate restarted at 2e-4.
 #   rede train --data data/ycb_sim --split train --out runs/ycb_sim_conf \
-#       --config configs/ycb_sim/finetune_confidence.yaml --threads 1
+#       --config configs/ycb_sim/finetune_confidence.yaml --threads 1 \
+#       --init-from runs/ycb_sim/last.pt    # the shipped fine-tune: from epoch 21 of that run
 epochs: 2
 batch_size: 16
 lr: 0.0002
@@ -95,4 +96,4 @@ data:
   n_fps_keypoints: 8
   verify_points: 0
   obj_ids: null
-init_from: runs/ycb_sim_e21_last.pt
+init_from: null          # given on the command line: --init-from RUN/last.pt
