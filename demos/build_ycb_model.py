@@ -6,7 +6,9 @@ Stages (each resumes where an interrupted run stopped; all settings in configs/y
 1. ``rede datagen`` the training split (seed 1000) and a held-out test split of heavy clutter
    (6-10 objects per scene, seed 2000);
 2. ``rede train`` the light estimator (configs/ycb_sim/train.yaml, one torch thread),
-   resuming the run committed in ``checkpoints/ycb_light/run/`` when there is one;
+   resuming the run committed in ``checkpoints/ycb_light/run/`` when there is one, then
+   fine-tune it with the confidence loss (configs/ycb_sim/finetune_confidence.yaml,
+   ``--init-from`` the run's last.pt);
 3. ``rede train-refiner`` the iterative refiner on the estimator's poses;
 4. ``rede eval`` and ``rede eval --ablation`` on the test split; the checkpoint, its configs
    and the report (JSON and plots) are copied to ``checkpoints/ycb_light/``.
@@ -78,7 +80,13 @@ def main(argv=None) -> int:
     train_args = ["--data", a.data, "--split", "train", "--out", est_run, "--config",
                   CONFIGS / "train.yaml", "--threads", "1"]
     rede("train", *train_args, *(["--resume"] if (est_run / "last.pt").is_file() else []))
-    ckpt = est_run / "best.pt"
+    # the fine-tune with the confidence loss, from the recipe run's weights (docs/learning.md)
+    ft_run = a.runs / "ycb_sim_conf"
+    ft_args = ["--data", a.data, "--split", "train", "--out", ft_run, "--config",
+               CONFIGS / "finetune_confidence.yaml", "--threads", "1"]
+    rede("train", *ft_args, *(["--resume"] if (ft_run / "last.pt").is_file()
+                              else ["--init-from", est_run / "last.pt"]))
+    ckpt = ft_run / "best.pt"
     if not a.skip_refiner:
         ref_args = ["--data", a.data, "--split", "train", "--ckpt", ckpt, "--out", ref_run,
                     "--config", CONFIGS / "refiner.yaml", "--threads", "1"]
