@@ -500,17 +500,12 @@ def _fill_new_defaults(stored, now, section):
     from ``now`` where they equal the default of ``section``'s dataclass field."""
     if not (isinstance(stored, dict) and isinstance(now, dict) and dataclasses.is_dataclass(section)):
         return stored
-    defaults = to_dict(type(section)()) if _constructible(type(section)) else {}
+    try:
+        defaults = to_dict(type(section)())
+    except Exception:  # noqa: BLE001 - a section without defaults for every field
+        return stored
     extra = {k: v for k, v in now.items() if k not in stored and k in defaults and defaults[k] == v}
     return {**stored, **extra}
-
-
-def _constructible(cls) -> bool:
-    try:
-        cls()
-    except Exception:  # noqa: BLE001 - a section without defaults for every field
-        return False
-    return True
 
 
 def validate(estimator, val_ds, max_samples: int, batch_size: int, num_workers: int,
