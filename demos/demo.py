@@ -76,9 +76,13 @@ class DemoConfig:
         "help": "training time budget, minutes (the optimisation; data generation aside)"})
     train_steps: Optional[int] = field(default=None, metadata={
         "help": "train exactly this many steps instead of filling --train-minutes"})
-    train_scenes: int = field(default=40, metadata={"help": "training scenes to generate"})
+    train_scenes: int = field(default=160, metadata={"help": "training scenes to generate"})
     train_views: int = field(default=4, metadata={"help": "views per training scene"})
     batch_size: int = field(default=16, metadata={"help": "training batch size"})
+    pose_loss: bool = field(default=False, metadata={
+        "help": "train the last quarter of the epochs with REDE's DOE pose loss too (a step "
+                "costs twice as much; at the demo's budget the offset loss alone, with the "
+                "steps that saves, reaches lower rotation errors: docs/learning.md)"})
     crop_size: int = field(default=64, metadata={"help": "colour crop side of the model, px"})
     num_points: int = field(default=128, metadata={"help": "points per object of the model"})
     overlays: int = field(default=4, metadata={"help": "test frames drawn with pose overlays"})
@@ -218,20 +222,23 @@ def generate(objects: str, root: Path, split: str, scenes: int, views: int, seed
 
 # ----------------------------------------------------------------------- training
 
-#: Fraction of the demo's epochs trained with the DOE pose loss (the last ones), as in the
-#: shipped recipe: it helps a little but doubles a step's cost (docs/learning.md).
+#: Fraction of the demo's epochs trained with the DOE pose loss (the last ones) under
+#: ``--pose-loss``, as in the shipped YCB recipe: a step with it costs twice as much.
 POSE_FRACTION = 0.25
 
 
-def plan_training(total_steps: int, steps_per_epoch: int = 40, max_epochs: int = 25
-                  ) -> tuple[int, int, int]:
+def plan_training(total_steps: int, steps_per_epoch: int = 40, max_epochs: int = 25,
+                  pose_loss: bool = True) -> tuple[int, int, int | None]:
     """Split ``total_steps`` into (epochs, steps per epoch, first epoch of the pose loss):
     at most ``max_epochs`` epochs of about ``steps_per_epoch`` steps, the DOE pose loss on
-    for the last :data:`POSE_FRACTION` of the epochs (at least the last one)."""
+    for the last :data:`POSE_FRACTION` of the epochs (at least the last one), or never
+    (``None``) without ``pose_loss``."""
     epochs = max(1, min(max_epochs, round(total_steps / steps_per_epoch)))
     if total_steps >= 2:
         epochs = max(2, epochs)
     per_epoch = max(1, total_steps // epochs)
+    if not pose_loss:
+        return epochs, per_epoch, None
     if epochs == 1:
         return epochs, per_epoch, 0
     return epochs, per_epoch, min(epochs - 1, max(1, round((1 - POSE_FRACTION) * epochs)))
@@ -249,14 +256,18 @@ class _OutOfTime(Exception):
     pass
 
 
-def train_config(cfg: DemoConfig, device: str, epochs: int, steps: int, pose_start: int):
-    """The small model's TrainConfig: the shipped model's recipe on smaller crops."""
+def train_config(cfg: DemoConfig, device: str, epochs: int, steps: int,
+                 pose_start: int | None):
+    """The small model's TrainConfig: the shipped model's recipe on smaller crops, with the
+    pose loss from epoch ``pose_start`` (0-based) or, for ``None``, the offset loss only."""
     from rede.core.config import build_config
     from rede.train import TrainConfig
 
     base = build_config(TrainConfig, None, TRAIN_RECIPE)
     return dataclasses.replace(
-        base, epochs=epochs, max_steps_per_epoch=steps, pose_loss_start_epoch=pose_start,
+        base, epochs=epochs, max_steps_per_epoch=steps,
+        pose_loss_start_epoch=0 if pose_start is None else pose_start,
+        loss=dataclasses.replace(base.loss, use_pose_loss=pose_start is not None),
         batch_size=cfg.batch_size, num_workers=0, val_fraction=0.0, seed=cfg.seed,
         device=device, log_every=max(1, min(10, steps)),
         data=dataclasses.replace(base.data, crop_size=cfg.crop_size, num_points=cfg.num_points))
@@ -271,6 +282,7 @@ def train_small_model(cfg: DemoConfig, objects: ObjectChoice, model_dir: Path,
            "train_views": cfg.train_views, "width": cfg.width, "height": cfg.height,
            "seed": cfg.seed, "batch_size": cfg.batch_size, "crop_size": cfg.crop_size,
            "num_points": cfg.num_points, "train_minutes": cfg.train_minutes,
+           "pose_loss": cfg.pose_loss,
            "train_steps": cfg.train_steps}
     model, record_path = model_dir / "model.pt", model_dir / "model.json"
     if model.is_file() and record_path.is_file():
@@ -295,18 +307,23 @@ def train_small_model(cfg: DemoConfig, objects: ObjectChoice, model_dir: Path,
         shutil.rmtree(calib, ignore_errors=True)
         rows: list[dict] = []
         n_cal = 3
-        train(train_config(cfg, device, 1, n_cal, 0), data, "train", calib, progress=False,
-              on_epoch_end=lambda e, row: rows.append(row))
+        train(train_config(cfg, device, 1, n_cal, 0 if cfg.pose_loss else None), data,
+              "train", calib, progress=False, on_epoch_end=lambda e, row: rows.append(row))
         shutil.rmtree(calib, ignore_errors=True)
         per_step = rows[0]["seconds"] / n_cal
-        total = steps_in_budget(budget - (time.perf_counter() - t_start), per_step)
-        print(f"    {per_step:.2f} s per step with the pose loss: {total} steps fit in "
-              f"{cfg.train_minutes:g} min", flush=True)
-    epochs, per_epoch, pose_start = plan_training(total)
+        left = budget - (time.perf_counter() - t_start)
+        if cfg.pose_loss:
+            total = steps_in_budget(left, per_step)
+        else:
+            total = steps_in_budget(left, per_step, offset_cost=1.0, pose_fraction=0.0)
+        print(f"    {per_step:.2f} s per step {'with' if cfg.pose_loss else 'without'} the "
+              f"pose loss: {total} steps fit in {cfg.train_minutes:g} min", flush=True)
+    epochs, per_epoch, pose_start = plan_training(total, pose_loss=cfg.pose_loss)
     tcfg = train_config(cfg, device, epochs, per_epoch, pose_start)
+    losses = ("offset loss only" if pose_start is None
+              else f"pose loss from epoch {pose_start + 1}")
     print(f"    {epochs} epochs x {per_epoch} steps (batch {cfg.batch_size}, crop "
-          f"{cfg.crop_size} px, {cfg.num_points} points; pose loss from epoch "
-          f"{pose_start + 1}) -> {run}", flush=True)
+          f"{cfg.crop_size} px, {cfg.num_points} points; {losses}) -> {run}", flush=True)
     shutil.rmtree(run, ignore_errors=True)
     epoch_s: list[float] = []
 

@@ -2,11 +2,17 @@
 
 Boxes of three aspect ratios, two cans, a bottle (lathe profile), a mug (hollow lathe with a
 handle), an L-shaped block and one plain cylinder whose texture depends on height only (the
-one object marked ``symmetric``). Sizes are 3.5-21 cm, like YCB objects. Each texture is a
-distinct procedural pattern (stripes, checkers, smooth noise) with randomly placed colour
-blocks, so objects are told apart and their rotation is observable.
+one object marked ``symmetric``). Sizes are 3.5-21 cm, like YCB objects.
 
-Each object is written once to ``<cache>/procedural/v1/<name>/`` as ``textured.obj`` +
+Most of these shapes have geometric twins: a box looks the same after a half-turn about any
+of its axes, a can after any turn about its own. Only the texture tells the twins apart, so
+the textures are made to be read at a small model's 64 px crops: each box face has its own
+hue, and a lathe's hue runs once round the colour wheel with the angle about its axis (its
+lower part pale). A stripes, checkers or noise pattern modulates the brightness, and
+off-centre dark marks stand for logos. (With v1's finer patterns in one hue per object, the
+demo's model, trained for 7 minutes, could not read the twins apart: docs/learning.md.)
+
+Each object is written once to ``<cache>/procedural/<VERSION>/<name>/`` as ``textured.obj`` +
 ``textured.mtl`` + ``texture_map.png`` (mesh frame: metres, centred on the bounding box)
 and ``collision.obj``, an exact convex decomposition (one ``o`` group per convex part:
 the hull for convex shapes, frustums for lathes, wall sectors for the mug, two boxes for
@@ -26,7 +32,7 @@ import numpy as np
 
 from sim.scene.objects import ObjectSpec, _write_parts_obj, default_cache_dir
 
-VERSION = "v1"
+VERSION = "v2"          # v2: textures whose colour gives the orientation
 TEX_SIZE = 512
 N_SEG = 48                   # angular segments of lathe shapes
 
@@ -254,40 +260,80 @@ def _l_block():
     return pieces, [box_corners(base, cb), box_corners(post, cp)]
 
 
+def _hsv(h, s, v) -> np.ndarray:
+    """(H, W, 3) uint8 RGB from hue, saturation and value arrays in [0, 1]."""
+    from PIL import Image
+    hsv = np.stack(np.broadcast_arrays(h % 1.0, s, v), axis=-1)
+    return np.array(Image.fromarray((np.clip(hsv, 0, 1) * 255).astype(np.uint8), "HSV")
+                      .convert("RGB"))
+
+
+def _value(kind: str, rng: np.random.Generator, size: int = TEX_SIZE) -> np.ndarray:
+    """(size, size) brightness in [0.6, 1]: ``kind``'s pattern as light and dark levels."""
+    levels = pattern(kind, rng, 0.0, size, n_blocks=0).astype(np.float32).mean(-1)
+    span = np.ptp(levels)
+    return 0.6 + 0.4 * (levels - levels.min()) / (span if span > 0 else 1.0)
+
+
+def _marks(img: np.ndarray, rng: np.random.Generator, cells: tuple[int, int]) -> np.ndarray:
+    """A dark off-centre mark in each cell of a ``cells`` = (columns, rows) grid (a "logo")."""
+    h, w = img.shape[0] // cells[1], img.shape[1] // cells[0]
+    for r in range(cells[1]):
+        for c in range(cells[0]):
+            y0 = r * h + int(rng.integers(h // 8, h // 2))
+            x0 = c * w + int(rng.integers(w // 8, w // 2))
+            img[y0:y0 + h // 5, x0:x0 + w // 4] = (img[y0:y0 + h // 5, x0:x0 + w // 4] * 0.25
+                                                   ).astype(np.uint8)
+    return img
+
+
+def _wheel_tex(kind, hue):
+    """A lathe's texture whose colour says where a point is: the hue runs once round the
+    colour wheel with the angle about the axis (u) and the lower 40 % (v) is pale, so one
+    point's colour gives its angle and its half even at the demo's 64 px crops; ``kind``'s
+    pattern modulates the brightness."""
+    def make(rng):
+        yy, xx = np.mgrid[0:TEX_SIZE, 0:TEX_SIZE].astype(np.float32) / TEX_SIZE
+        sat = np.where(yy > 0.4, 0.9, 0.35)
+        return _marks(_hsv(hue + xx, sat, _value(kind, rng)), rng, (4, 1))
+    return make
+
+
+def _cells_tex(kind, hue, cols: int = 3, rows: int = 2):
+    """An atlas of ``cols`` x ``rows`` face cells (:func:`box_piece`'s 3 x 2 layout), each
+    face its own hue spread round the colour wheel: which faces are in view, and so which
+    of a box's geometric twins it is, reads from colour alone; ``kind``'s pattern
+    modulates the brightness, and each face has an off-centre dark mark."""
+    def make(rng):
+        yy, xx = np.mgrid[0:TEX_SIZE, 0:TEX_SIZE].astype(np.float32) / TEX_SIZE
+        cell = np.floor(xx * cols) + cols * np.floor(yy * rows)
+        order = rng.permutation(cols * rows)            # neighbouring cells, distant hues
+        return _marks(_hsv(hue + order[cell.astype(int)] / (cols * rows), 0.85,
+                           _value(kind, rng)), rng, (cols, rows))
+    return make
+
+
 def _tex(kind, hue):
     return lambda rng: pattern(kind, rng, hue)
 
 
-def _box_tex(kind, hue):
-    """A 3x2 atlas for box faces: one pattern, each cell with its own tint and blocks."""
-    def make(rng):
-        img = pattern(kind, rng, hue)
-        h, w = img.shape[0] // 2, img.shape[1] // 3
-        for k in range(6):
-            cell = img[(k // 3) * h:(k // 3 + 1) * h, (k % 3) * w:(k % 3 + 1) * w]
-            cell[:] = (cell * rng.uniform(0.6, 1.0, 3)).astype(np.uint8)
-            y0, x0 = int(rng.integers(0, h // 2)), int(rng.integers(0, w // 2))
-            cell[y0:y0 + h // 4, x0:x0 + w // 3] = rng.integers(0, 256, 3)   # off-centre mark
-        return img
-    return make
-
-
 OBJECTS: tuple[ProceduralObject, ...] = (
-    ProceduralObject("box_tall", 0.41, _box((0.06, 0.16, 0.21)), _box_tex("stripes", 0.0)),
-    ProceduralObject("box_medium", 0.51, _box((0.045, 0.09, 0.175)), _box_tex("checkers", 0.6)),
-    ProceduralObject("box_flat", 0.19, _box((0.09, 0.11, 0.035)), _box_tex("noise", 0.3)),
-    ProceduralObject("can_soup", 0.35, _lathe(_can_profile(0.033, 0.10)), _tex("stripes", 0.08)),
-    ProceduralObject("can_tuna", 0.17, _lathe(_can_profile(0.043, 0.033)), _tex("noise", 0.5)),
-    ProceduralObject("bottle", 0.60, _lathe(_bottle_profile()), _tex("checkers", 0.15)),
-    ProceduralObject("mug", 0.12, _mug, _tex("noise", 0.8)),
-    ProceduralObject("l_block", 0.15, _l_block, _tex("stripes", 0.4)),
+    ProceduralObject("box_tall", 0.41, _box((0.06, 0.16, 0.21)), _cells_tex("stripes", 0.0)),
+    ProceduralObject("box_medium", 0.51, _box((0.045, 0.09, 0.175)), _cells_tex("checkers", 0.6)),
+    ProceduralObject("box_flat", 0.19, _box((0.09, 0.11, 0.035)), _cells_tex("noise", 0.3)),
+    ProceduralObject("can_soup", 0.35, _lathe(_can_profile(0.033, 0.10)),
+                     _wheel_tex("stripes", 0.08)),
+    ProceduralObject("can_tuna", 0.17, _lathe(_can_profile(0.043, 0.033)), _wheel_tex("noise", 0.5)),
+    ProceduralObject("bottle", 0.60, _lathe(_bottle_profile()), _wheel_tex("checkers", 0.15)),
+    ProceduralObject("mug", 0.12, _mug, _wheel_tex("noise", 0.8)),
+    ProceduralObject("l_block", 0.15, _l_block, _cells_tex("stripes", 0.4, cols=6)),
     ProceduralObject("cylinder_plain", 0.25, _lathe(_can_profile(0.028, 0.12)),
                      _tex("bands", 0.7), symmetric=True),
 )
 
 
 def build_procedural_set(cache_dir: Path | None = None) -> list[ObjectSpec]:
-    """The built-in set (obj_ids 1..9), written under ``<cache>/procedural/v1/`` on first use."""
+    """The built-in set (obj_ids 1..9), written under ``<cache>/procedural/<VERSION>/`` on first use."""
     root = (Path(cache_dir) if cache_dir is not None else default_cache_dir()) \
         / "procedural" / VERSION
     specs = []

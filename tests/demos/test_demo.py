@@ -162,8 +162,19 @@ def test_training_plan_fits_the_budget(demo):
     for total in (3, 37, 250, 5000):
         epochs, per_epoch, start = demo.plan_training(total)
         assert epochs * per_epoch <= total and 0 <= start < epochs
+    # the demo's default: the offset loss only, every epoch
+    assert demo.plan_training(1000, pose_loss=False) == (25, 40, None)
     # pose steps 0.5 s on a quarter of the steps, offset-only 0.25 s on the rest
     assert demo.steps_in_budget(60.0, 0.5) == 192
+    assert demo.steps_in_budget(60.0, 0.25, offset_cost=1.0, pose_fraction=0.0) == 240
+
+
+def test_train_config_switches_the_pose_loss(demo):
+    cfg = demo.DemoConfig()
+    off = demo.train_config(cfg, "cpu", 4, 10, None)
+    on = demo.train_config(cfg, "cpu", 4, 10, 3)
+    assert not off.loss.use_pose_loss and on.loss.use_pose_loss and on.pose_loss_start_epoch == 3
+    assert (off.data.crop_size, off.data.num_points) == (cfg.crop_size, cfg.num_points)
     with pytest.raises(ConfigError, match="train-minutes"):
         demo.DemoConfig(train_minutes=0)
 

@@ -4,7 +4,7 @@ import trimesh
 from PIL import Image
 
 from sim.scene.objects import load_mesh, load_objects
-from sim.scene.procedural import FILES, OBJECTS, build_procedural_set
+from sim.scene.procedural import FILES, OBJECTS, VERSION, build_procedural_set
 
 
 @pytest.fixture(scope="module")
@@ -57,6 +57,27 @@ def test_textures_differ_and_only_the_symmetric_one_is_uniform_around(specs):
         assert (spread == 0) == s.symmetric, s.name
 
 
+def _cell_colours(img: np.ndarray, cols: int, rows: int) -> np.ndarray:
+    h, w = img.shape[0] // rows, img.shape[1] // cols
+    return np.array([img[r * h:(r + 1) * h, c * w:(c + 1) * w].reshape(-1, 3).mean(0)
+                     for r in range(rows) for c in range(cols)])
+
+
+def test_colour_tells_a_shapes_geometric_twins_apart(specs):
+    """Box faces differ in colour (a half-turn swaps a face with one of another colour), and
+    a lathe's colour changes round its axis (opposite sides differ): the orientation reads
+    from the colour of a few points, which a small model learns within the demo's budget."""
+    tex = {s.name: _texture(s) for s in specs}
+    for name, cols in (("box_tall", 3), ("box_medium", 3), ("box_flat", 3), ("l_block", 6)):
+        c = _cell_colours(tex[name], cols, 2)
+        d = np.linalg.norm(c[:, None] - c[None], axis=-1) + np.eye(len(c)) * 1e9
+        assert d.min() > 25, name
+    for name in ("can_soup", "can_tuna", "bottle", "mug"):
+        column = tex[name].mean(0)                                   # (W, 3) mean over rows
+        opposite = np.roll(column, column.shape[0] // 2, axis=0)
+        assert np.linalg.norm(column - opposite, axis=-1).min() > 25, name
+
+
 def test_collision_meshes_are_convex_parts_that_fit_the_visual(specs):
     import pybullet
     c = pybullet.connect(pybullet.DIRECT)
@@ -104,7 +125,7 @@ def test_build_is_deterministic_and_idempotent(specs, tmp_path):
     stamps = {p: p.stat().st_mtime_ns for s in again for p in s.mesh_path.parent.iterdir()}
     build_procedural_set(tmp_path)
     assert stamps == {p: p.stat().st_mtime_ns for s in again for p in s.mesh_path.parent.iterdir()}
-    root = tmp_path / "procedural" / "v1"
+    root = tmp_path / "procedural" / VERSION
     assert sorted(p.name for p in root.iterdir()) == sorted(s.name for s in specs)  # no temp
 
 
@@ -117,4 +138,4 @@ def test_incomplete_object_is_rebuilt(tmp_path):
 
 def test_load_objects_procedural(tmp_path):
     specs = load_objects("procedural", cache_dir=tmp_path)
-    assert specs[0].mesh_path.is_relative_to(tmp_path / "procedural" / "v1")
+    assert specs[0].mesh_path.is_relative_to(tmp_path / "procedural" / VERSION)
