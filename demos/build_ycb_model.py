@@ -7,8 +7,8 @@ Stages (each resumes where an interrupted run stopped; all settings in configs/y
    (6-10 objects per scene, seed 2000);
 2. ``rede train`` the light estimator (configs/ycb_sim/train.yaml, one torch thread),
    resuming the run committed in ``checkpoints/ycb_light/run/`` when there is one, then
-   fine-tune it with the confidence loss (configs/ycb_sim/finetune_confidence.yaml,
-   ``--init-from`` the run's last.pt);
+   fine-tune it twice with the confidence loss (:data:`FINETUNES`, each ``--init-from`` the
+   last.pt of the stage before);
 3. ``rede train-refiner`` the iterative refiner on the estimator's poses;
 4. ``rede eval`` and ``rede eval --ablation`` on the test split; the checkpoint, its configs
    and the report (JSON and plots) are copied to ``checkpoints/ycb_light/``.
@@ -23,6 +23,9 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs" / "ycb_sim"
+#: The fine-tunes after the recipe's run, in order: (run folder under --runs, config).
+FINETUNES = (("ycb_sim_conf", "finetune_confidence.yaml"),
+             ("ycb_sim_conf2", "finetune_confidence_2.yaml"))
 
 
 def rede(*args) -> None:
@@ -80,13 +83,16 @@ def main(argv=None) -> int:
     train_args = ["--data", a.data, "--split", "train", "--out", est_run, "--config",
                   CONFIGS / "train.yaml", "--threads", "1"]
     rede("train", *train_args, *(["--resume"] if (est_run / "last.pt").is_file() else []))
-    # the fine-tune with the confidence loss, from the recipe run's weights (docs/learning.md)
-    ft_run = a.runs / "ycb_sim_conf"
-    ft_args = ["--data", a.data, "--split", "train", "--out", ft_run, "--config",
-               CONFIGS / "finetune_confidence.yaml", "--threads", "1"]
-    rede("train", *ft_args, *(["--resume"] if (ft_run / "last.pt").is_file()
-                              else ["--init-from", est_run / "last.pt"]))
-    ckpt = ft_run / "best.pt"
+    # the fine-tunes with the confidence loss, each from the weights before (docs/learning.md)
+    prev = est_run
+    for name, config in FINETUNES:
+        ft_run = a.runs / name
+        ft_args = ["--data", a.data, "--split", "train", "--out", ft_run, "--config",
+                   CONFIGS / config, "--threads", "1"]
+        rede("train", *ft_args, *(["--resume"] if (ft_run / "last.pt").is_file()
+                                  else ["--init-from", prev / "last.pt"]))
+        prev = ft_run
+    ckpt = prev / "best.pt"
     if not a.skip_refiner:
         ref_args = ["--data", a.data, "--split", "train", "--ckpt", ckpt, "--out", ref_run,
                     "--config", CONFIGS / "refiner.yaml", "--threads", "1"]

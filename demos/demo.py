@@ -306,11 +306,11 @@ def train_small_model(cfg: DemoConfig, objects: ObjectChoice, model_dir: Path,
         calib = model_dir / "calibration"
         shutil.rmtree(calib, ignore_errors=True)
         rows: list[dict] = []
-        n_cal = 3
-        train(train_config(cfg, device, 1, n_cal, 0 if cfg.pose_loss else None), data,
+        n_cal = 20     # two epochs: the first warms up (allocations, caches), the second is timed
+        train(train_config(cfg, device, 2, n_cal, 0 if cfg.pose_loss else None), data,
               "train", calib, progress=False, on_epoch_end=lambda e, row: rows.append(row))
         shutil.rmtree(calib, ignore_errors=True)
-        per_step = rows[0]["seconds"] / n_cal
+        per_step = rows[-1]["seconds"] / n_cal
         left = budget - (time.perf_counter() - t_start)
         if cfg.pose_loss:
             total = steps_in_budget(left, per_step)
