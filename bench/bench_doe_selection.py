@@ -1,0 +1,206 @@
+"""How much of the DOE's candidate bank the residual score turns into accuracy.
+
+The network runs once over the samples; then the pose is solved from its keypoints by each of:
+
+- one SVD over all K keypoints (the confidence-weighted keypoints, as DOE uses them);
+- the paper's bank of minimal solvers, C(K, 3) Kabsch fits, weighted by their residuals
+  (:func:`rede.doe.estimate_pose`, the inference settings of :class:`rede.api.EstimatorSettings`);
+- larger banks: the minimal fits plus every fit on ``K - j`` keypoints for each given ``j``
+  and the fit on all K (``--drop 1 2`` adds the leave-one-out and leave-two-out fits), scored
+  and weighted the same way;
+- the **oracle pick**: the candidate of the bank (minimal fits + the all-K fit) with the
+  smallest ADD(-S) error, an upper bound on what any scoring of this bank can reach.
+
+It prints, per solver, the mean over objects of ADD-S AUC, ADD(-S) AUC, ADD(-S) < 0.1 d and the
+rotation median of the non-symmetric objects, and its milliseconds per object (one thread, the
+residuals of all candidates included).  ``--split train`` scores the validation scenes that
+training holds out (``--val-fraction``, ``--seed`` as the run's), the place to choose settings;
+the test split is for confirming them.
+
+    python bench/bench_doe_selection.py --ckpt checkpoints/ycb_light/model.pt \\
+        --data data/ycb_sim --split train --max-samples 300 --mask gt --drop 1 2
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def bank(model_kps: torch.Tensor, kps: torch.Tensor, sizes) -> tuple[torch.Tensor, torch.Tensor]:
+    """Kabsch fits on every keypoint subset of each size in ``sizes``: model_kps, kps (B, K, 3)
+    -> R (B, C, 3, 3), t (B, C, 3), C = sum of C(K, s)."""
+    from rede.doe import kabsch
+
+    K = kps.shape[1]
+    Rs, ts = [], []
+    for s in sizes:
+        idx = torch.tensor(list(itertools.combinations(range(K), s)), device=kps.device)
+        R, t = kabsch(model_kps[:, idx], kps[:, idx])
+        Rs.append(R)
+        ts.append(t)
+    return torch.cat(Rs, 1), torch.cat(ts, 1)
+
+
+def network_outputs(pe, dataset, indices, batch_size: int) -> list[dict]:
+    """Run the network once over ``indices`` of ``dataset`` -> per batch {points, offsets,
+    conf, obj_id, R, t, model_kps, model_points}."""
+    from rede.evaluate import EvalItems, collate_eval
+
+    loader = torch.utils.data.DataLoader(EvalItems(dataset, indices), batch_size=batch_size,
+                                         collate_fn=collate_eval)
+    batches = []
+    pe.model.eval()
+    with torch.no_grad():
+        for chunk in loader:
+            b = chunk["batch"]
+            if b is None:
+                continue
+            obj_id = torch.as_tensor(b["obj_id"])
+            out = pe.model(b["rgb"], b["points"], b["choose"], pe.head_index(obj_id))
+            batches.append(dict(points=b["points"], offsets=out["offsets"], conf=out["conf"],
+                                obj_id=obj_id, R=b["R"].double(), t=b["t"].double(),
+                                model_kps=pe.keypoints(obj_id).float(),
+                                model_points=pe.model_points(obj_id).float()))
+    return batches
+
+
+def score(pe, batches, solve) -> dict:
+    """``solve(batch) -> (R, t)`` over the cached batches -> mean-over-objects metrics."""
+    from rede import metrics
+
+    records, rot, seconds = [], [], 0.0
+    for b in batches:
+        t0 = time.perf_counter()
+        R, t = solve(b)
+        seconds += time.perf_counter() - t0
+        R, t, pts = R.double(), t.double(), b["model_points"].double()
+        add = metrics.add(R, t, b["R"], b["t"], pts)
+        adds = metrics.adds(R, t, b["R"], b["t"], pts)
+        err = metrics.rotation_error_deg(R, b["R"])
+        for j, o in enumerate(b["obj_id"].tolist()):
+            ob = pe.objects[o]
+            records.append(dict(obj_id=o, adds=float(adds[j]), add=float(add[j]),
+                                add_or_adds=float(adds[j] if ob.symmetric else add[j]),
+                                diameter=ob.diameter, symmetric=ob.symmetric))
+            if not ob.symmetric:
+                rot.append(float(err[j]))
+    mean = metrics.per_object_table(records).mean
+    return {"adds_auc": mean.adds_auc, "add_s_auc": mean.add_s_auc,
+            "add_s_below_01d": mean.add_s_below_01d,
+            "rot_median_deg": float(np.median(rot)) if rot else float("nan"),
+            "ms_per_object": 1000 * seconds / max(1, len(records))}
+
+
+def solvers(pe, drops, seed: int):
+    """{name: solve(batch) -> (R, t)} of the compared pose solvers."""
+    from rede import metrics
+    from rede.doe import aggregate_keypoints, aggregate_poses, candidate_residuals, \
+        estimate_pose, kabsch, random_subset
+
+    s = pe.settings
+    g = torch.Generator().manual_seed(seed)
+
+    def kps_of(b):
+        return aggregate_keypoints(b["points"], b["offsets"], b["conf"],
+                                   weighted=s.doe_keypoints)
+
+    def svd(b):
+        return kabsch(b["model_kps"], kps_of(b))
+
+    def minimal(b):
+        est = estimate_pose(b["points"], b["offsets"], b["conf"], b["model_kps"],
+                            b["model_points"], temperature=s.temperature,
+                            doe_keypoints=s.doe_keypoints,
+                            n_residual_points=s.n_residual_points,
+                            n_model_points=s.n_model_points, generator=g)
+        return est.R, est.t
+
+    def larger(sizes):
+        def solve(b):
+            Rc, tc = bank(b["model_kps"], kps_of(b), sizes)
+            scene = random_subset(b["points"], s.n_residual_points, g)
+            model = random_subset(b["model_points"], s.n_model_points, g)
+            return aggregate_poses(Rc, tc, candidate_residuals(Rc, tc, model, scene),
+                                   s.temperature)
+        return solve
+
+    def oracle(b):
+        K = b["model_kps"].shape[1]
+        Rc, tc = bank(b["model_kps"], kps_of(b), (3, K))
+        sym = torch.tensor([pe.objects[o].symmetric for o in b["obj_id"].tolist()])
+        pts = b["model_points"].double()
+        err = torch.stack([torch.where(
+            sym, metrics.adds(Rc[:, c].double(), tc[:, c].double(), b["R"], b["t"], pts),
+            metrics.add(Rc[:, c].double(), tc[:, c].double(), b["R"], b["t"], pts))
+            for c in range(Rc.shape[1])], 1)
+        best = err.argmin(1)
+        ar = torch.arange(len(best))
+        return Rc[ar, best], tc[ar, best]
+
+    K = pe.keypoints(torch.as_tensor(pe.obj_ids[:1])).shape[1]
+    out = {"one SVD over all keypoints": svd, f"DOE, minimal bank (C({K},3))": minimal}
+    for d in drops:
+        sizes = (3, *sorted({K - j for j in range(1, d + 1)}), K)
+        n = sum(len(list(itertools.combinations(range(K), k))) for k in sizes)
+        out[f"DOE, sizes {sizes} ({n} fits)"] = larger(sizes)
+    out["oracle pick among the minimal fits + all-K fit"] = oracle
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--ckpt", required=True, help="checkpoint (model.pt / RUN/best.pt)")
+    p.add_argument("--data", required=True, type=Path, help="BOP data set folder")
+    p.add_argument("--split", default="train",
+                   help="split; 'train' scores its held-out validation scenes (default)")
+    p.add_argument("--val-fraction", type=float, default=0.1,
+                   help="with --split train: the fraction of scenes training held out")
+    p.add_argument("--mask", choices=["gt", "noisy"], default="gt", help="object masks")
+    p.add_argument("--max-samples", type=int, default=300, help="evenly spread samples")
+    p.add_argument("--drop", type=int, nargs="*", default=[1, 2],
+                   help="larger banks to compare: minimal fits + fits on K-1..K-j keypoints "
+                        "+ the all-K fit, one bank per j")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--seed", type=int, default=0, help="run seed (validation scenes, subsets)")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+
+    from rede.api import PoseEstimator
+    from rede.data import BOPFrameSource, PoseDataset
+    from rede.evaluate import evenly_spaced
+    from rede.train import SceneSubset, split_scenes
+
+    pe = PoseEstimator.from_checkpoint(args.ckpt, refine=False)
+    cfg = dataclasses.replace(pe.data_cfg, mask_source=args.mask, augment=False)
+    source = BOPFrameSource(args.data, args.split, cfg.min_visib_fract, cfg.min_valid_points,
+                            pe.obj_ids)
+    where = args.split
+    if args.split == "train":
+        scenes = sorted(set(int(s) for s in source.refs[:, 0]))
+        _, val = split_scenes(scenes, args.val_fraction, args.seed)
+        source, where = SceneSubset(source, val), f"{len(val)} held-out scenes of 'train'"
+    dataset = PoseDataset(source, pe.objects, cfg, train=False, seed=args.seed)
+    indices = evenly_spaced(len(dataset), args.max_samples)
+    batches = network_outputs(pe, dataset, indices, args.batch_size)
+    n = sum(len(b["obj_id"]) for b in batches)
+    print(f"{args.ckpt}: {n} samples of {where}, {args.mask} masks, network alone "
+          f"(no refiner, no ICP)")
+    print(f"{'pose solver':52s} {'ADD-S AUC':>9s} {'ADD(-S) AUC':>11s} {'<0.1d':>6s} "
+          f"{'rot med':>7s} {'ms/obj':>6s}")
+    for name, solve in solvers(pe, args.drop, args.seed).items():
+        r = score(pe, batches, solve)
+        print(f"{name:52s} {r['adds_auc']:9.2f} {r['add_s_auc']:11.2f} "
+              f"{r['add_s_below_01d']:6.2f} {r['rot_median_deg']:7.1f} {r['ms_per_object']:6.1f}",
+              flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
