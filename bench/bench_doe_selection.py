@@ -49,7 +49,7 @@ def bank(model_kps: torch.Tensor, kps: torch.Tensor, sizes) -> tuple[torch.Tenso
 
 def network_outputs(pe, dataset, indices, batch_size: int) -> list[dict]:
     """Run the network once over ``indices`` of ``dataset`` -> per batch {points, offsets,
-    conf, obj_id, R, t, model_kps, model_points}."""
+    conf, obj_id, symmetric, R, t, model_kps, model_points}."""
     from rede.evaluate import EvalItems, collate_eval
 
     loader = torch.utils.data.DataLoader(EvalItems(dataset, indices), batch_size=batch_size,
@@ -65,43 +65,54 @@ def network_outputs(pe, dataset, indices, batch_size: int) -> list[dict]:
             out = pe.model(b["rgb"], b["points"], b["choose"], pe.head_index(obj_id))
             batches.append(dict(points=b["points"], offsets=out["offsets"], conf=out["conf"],
                                 obj_id=obj_id, R=b["R"].double(), t=b["t"].double(),
+                                symmetric=torch.tensor([pe.objects[int(o)].symmetric
+                                                        for o in obj_id]),
                                 model_kps=pe.keypoints(obj_id).float(),
                                 model_points=pe.model_points(obj_id).float()))
     return batches
 
 
 def score(pe, batches, solve) -> dict:
-    """``solve(batch) -> (R, t)`` over the cached batches -> mean-over-objects metrics."""
+    """``solve(batch) -> (R, t)`` over the cached batches -> mean-over-objects metrics
+    (:func:`rede.evaluate.summarize`, the tables ``rede eval`` prints)."""
     from rede import metrics
+    from rede.evaluate import summarize
 
-    records, rot, seconds = [], [], 0.0
+    cols = {k: [] for k in ("obj_id", "add", "adds", "add_or_adds", "rot_err_deg")}
+    seconds = 0.0
     for b in batches:
         t0 = time.perf_counter()
         R, t = solve(b)
         seconds += time.perf_counter() - t0
         R, t, pts = R.double(), t.double(), b["model_points"].double()
-        add = metrics.add(R, t, b["R"], b["t"], pts)
-        adds = metrics.adds(R, t, b["R"], b["t"], pts)
-        err = metrics.rotation_error_deg(R, b["R"])
-        for j, o in enumerate(b["obj_id"].tolist()):
-            ob = pe.objects[o]
-            records.append(dict(obj_id=o, adds=float(adds[j]), add=float(add[j]),
-                                add_or_adds=float(adds[j] if ob.symmetric else add[j]),
-                                diameter=ob.diameter, symmetric=ob.symmetric))
-            if not ob.symmetric:
-                rot.append(float(err[j]))
-    mean = metrics.per_object_table(records).mean
-    return {"adds_auc": mean.adds_auc, "add_s_auc": mean.add_s_auc,
-            "add_s_below_01d": mean.add_s_below_01d,
-            "rot_median_deg": float(np.median(rot)) if rot else float("nan"),
-            "ms_per_object": 1000 * seconds / max(1, len(records))}
+        cols["obj_id"].append(b["obj_id"].numpy())
+        cols["add"].append(metrics.add(R, t, b["R"], b["t"], pts).numpy())
+        cols["adds"].append(metrics.adds(R, t, b["R"], b["t"], pts).numpy())
+        cols["add_or_adds"].append(metrics.add_or_adds(R, t, b["R"], b["t"], pts,
+                                                       b["symmetric"]).numpy())
+        cols["rot_err_deg"].append(metrics.rotation_error_deg(R, b["R"]).numpy())
+    samples = {k: np.concatenate(v) for k, v in cols.items()}
+    samples["diameter"] = np.array([pe.objects[int(o)].diameter for o in samples["obj_id"]])
+    samples["symmetric"] = np.array([pe.objects[int(o)].symmetric for o in samples["obj_id"]])
+    summary = summarize(samples)
+    mean = summary["mean"]
+    return {"adds_auc": mean["adds_auc"], "add_s_auc": mean["add_s_auc"],
+            "add_s_below_01d": mean["add_s_below_01d"],
+            "rot_median_deg": summary["rotation"]["all"]["rot_median_deg"],
+            "ms_per_object": 1000 * seconds / max(1, len(samples["obj_id"]))}
 
 
 def solvers(pe, drops, seed: int):
     """{name: solve(batch) -> (R, t)} of the compared pose solvers."""
     from rede import metrics
-    from rede.doe import aggregate_keypoints, aggregate_poses, candidate_residuals, \
-        estimate_pose, kabsch, random_subset
+    from rede.doe import (
+        aggregate_keypoints,
+        aggregate_poses,
+        candidate_residuals,
+        estimate_pose,
+        kabsch,
+        random_subset,
+    )
 
     s = pe.settings
     g = torch.Generator().manual_seed(seed)
@@ -133,12 +144,10 @@ def solvers(pe, drops, seed: int):
     def oracle(b):
         K = b["model_kps"].shape[1]
         Rc, tc = bank(b["model_kps"], kps_of(b), (3, K))
-        sym = torch.tensor([pe.objects[o].symmetric for o in b["obj_id"].tolist()])
         pts = b["model_points"].double()
-        err = torch.stack([torch.where(
-            sym, metrics.adds(Rc[:, c].double(), tc[:, c].double(), b["R"], b["t"], pts),
-            metrics.add(Rc[:, c].double(), tc[:, c].double(), b["R"], b["t"], pts))
-            for c in range(Rc.shape[1])], 1)
+        err = torch.stack([metrics.add_or_adds(Rc[:, c].double(), tc[:, c].double(), b["R"],
+                                               b["t"], pts, b["symmetric"])
+                           for c in range(Rc.shape[1])], 1)
         best = err.argmin(1)
         ar = torch.arange(len(best))
         return Rc[ar, best], tc[ar, best]
