@@ -27,10 +27,22 @@ def test_shipped_config_loads(path):
     assert cfg is not None
 
 
+def _build_script_finetunes():
+    """``FINETUNES`` of demos/build_ycb_model.py, the fine-tunes the rebuild runs."""
+    import importlib.util
+    path = CONFIGS.parent / "demos" / "build_ycb_model.py"
+    spec = importlib.util.spec_from_file_location("build_ycb_model", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.FINETUNES
+
+
 def test_the_fine_tunes_are_the_recipe_with_the_confidence_loss():
     from rede.train import TrainConfig
     recipe = build_config(TrainConfig, None, CONFIGS / "ycb_sim" / "train.yaml")
-    for name in ("finetune_confidence.yaml", "finetune_confidence_2.yaml"):
+    finetunes = _build_script_finetunes()
+    assert finetunes
+    for _, name in finetunes:
         ft = build_config(TrainConfig, None, CONFIGS / "ycb_sim" / name)
         assert ft.loss.confidence_weight > 0 and recipe.loss.confidence_weight == 0
         assert ft.network == recipe.network and ft.data.crop_size == recipe.data.crop_size
