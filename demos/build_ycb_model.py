@@ -4,7 +4,7 @@
 
 Stages (each resumes where an interrupted run stopped; all settings in configs/ycb_sim/):
 1. ``rede datagen`` the training split (seed 1000) and a held-out test split of heavy clutter
-   (6-10 objects per scene, seed 2000);
+   (6-10 objects per scene, seed 3000);
 2. ``rede train`` the light estimator (configs/ycb_sim/train.yaml, one torch thread),
    resuming the run committed in ``checkpoints/ycb_light/run/`` when there is one, then
    fine-tune it twice with the confidence loss (:data:`FINETUNES`, each ``--init-from`` the
