@@ -1,9 +1,11 @@
 # The next YCB run (docs/learning.md, "The run with the confidence loss from the start"): the
 # recipe (train.yaml) with the confidence loss from the first step, as arm H did on four
-# objects, and one cosine schedule over 24 epochs. About 14 min an epoch on one core, longer
-# once the pose loss starts; it resumes from its committed run folder:
+# objects, and one cosine schedule over 24 epochs. 9-12 min an epoch on one core, or 6.7 min
+# in two processes on the 2 cores (11.3 min once the pose loss starts); it resumes from its
+# committed run folder:
 #   rede train --data data/ycb_sim --split train --out runs/ycb_sim_confstart \
 #       --config configs/ycb_sim/train_confidence.yaml --threads 1 [--resume]
+#   (or: torchrun --standalone --nproc_per_node=2 -m rede.cli train ... the same options)
 epochs: 24                # one cosine over the whole run (the shipped run restarted it twice)
 max_steps_per_epoch: 2600   # 41.6k samples an epoch, drawn afresh each epoch (of 52k)
 batch_size: 16
