@@ -253,13 +253,27 @@ class ShardSampler(DistributedSampler):
     ``seed_of_epoch(epoch)`` -> the generator seed of that epoch; call :meth:`set_epoch`
     before each epoch.  Without ``drop_last`` the permutation is padded (by repeating its
     start) to a multiple of ``num_replicas``, as ``DistributedSampler`` does.
+
+    ``weights`` (len(dataset),) non-negative, or None: instead of a permutation, each epoch
+    draws len(dataset) indices with replacement, index i with probability proportional to
+    ``weights[i]`` (oversampling some samples, e.g. the objects that train slowest); the
+    draw comes from the same generator, so every rank deals out the same order.
     """
 
     def __init__(self, dataset, num_replicas: int, rank: int,
-                 seed_of_epoch: Callable[[int], int], drop_last: bool = False):
+                 seed_of_epoch: Callable[[int], int], drop_last: bool = False,
+                 weights: Sequence[float] | None = None):
         super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=True,
                          drop_last=drop_last)
         self.seed_of_epoch = seed_of_epoch
+        self.weights = None
+        if weights is not None:
+            w = torch.as_tensor(weights, dtype=torch.float64)
+            if w.shape != (len(dataset),) or not bool(torch.isfinite(w).all()) \
+                    or bool((w < 0).any()) or not float(w.sum()) > 0:
+                raise DistributedError(f"sampler weights must be {len(dataset)} finite values "
+                                       f">= 0 with a positive sum, got shape {tuple(w.shape)}")
+            self.weights = w
 
     def __iter__(self):
         n = len(self.dataset)
@@ -267,7 +281,10 @@ class ShardSampler(DistributedSampler):
         # A shuffling DataLoader first draws its workers' base seed from its generator, then
         # its RandomSampler draws the permutation from the same generator.
         torch.empty((), dtype=torch.int64).random_(generator=g)
-        order = torch.randperm(n, generator=g).tolist()
+        if self.weights is None:
+            order = torch.randperm(n, generator=g).tolist()
+        else:
+            order = torch.multinomial(self.weights, n, replacement=True, generator=g).tolist()
         if self.drop_last:
             order = order[:self.total_size]
         elif self.total_size > n:

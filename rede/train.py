@@ -140,6 +140,11 @@ class TrainOptions:
                 "when no --val-split is given (0: no validation)"})
     val_max_samples: int = field(default=200, metadata={
         "help": "validate on at most this many (evenly spread) samples"})
+    oversample_objects: Optional[list[int]] = field(default=None, metadata={
+        "help": "object ids drawn oversample_factor times as often as the others (each "
+                "epoch then draws its samples with replacement; None: a plain shuffle)"})
+    oversample_factor: float = field(default=1.0, metadata={
+        "help": "relative draw weight of the oversample_objects' samples"})
     max_train_scenes: Optional[int] = field(default=None, metadata={
         "help": "train on the first N scenes of the split only (after the validation "
                 "scenes are held out; None: all)"})
@@ -193,6 +198,8 @@ class TrainOptions:
             raise ConfigError(f"max_train_scenes must be >= 1, got {self.max_train_scenes}")
         if self.pose_loss_start_epoch < 0:
             raise ConfigError("pose_loss_start_epoch must be >= 0")
+        if not self.oversample_factor > 0:
+            raise ConfigError(f"oversample_factor must be > 0, got {self.oversample_factor}")
         if self.amp_dtype not in AMP_DTYPES:
             raise ConfigError(f"amp_dtype must be one of {AMP_DTYPES}, got {self.amp_dtype!r}")
         if self.dist_backend not in DIST_BACKENDS:
@@ -683,7 +690,8 @@ def _open_run(cfg: TrainConfig, data_root, split: str, out_dir: Path, progress: 
     # (with persistent workers) is made once
     drop_last = len(train_ds) > cfg.batch_size
     sampler = ShardSampler(train_ds, dist.world_size, dist.rank,
-                           lambda e: epoch_seed(cfg.seed, e, 0))
+                           lambda e: epoch_seed(cfg.seed, e, 0),
+                           weights=oversample_weights(cfg, train_ds.source))
     loader = DataLoader(
         train_ds, batch_size=local_batch, sampler=sampler, num_workers=cfg.num_workers,
         worker_init_fn=worker_init_fn, drop_last=drop_last,
@@ -700,6 +708,21 @@ def _open_run(cfg: TrainConfig, data_root, split: str, out_dir: Path, progress: 
                 objects=objects, local_batch=local_batch, drop_last=drop_last,
                 last_path=last_path, best_path=best_path, log=log, start_epoch=start_epoch,
                 step=step, history=history, best_metric=max(val_hist) if val_hist else None)
+
+
+def oversample_weights(cfg: TrainConfig, source) -> list[float] | None:
+    """The per-sample draw weights of ``cfg.oversample_objects`` (``cfg.oversample_factor``
+    for their samples, 1 for the rest) over the frame source ``source``, or None for a plain
+    shuffle; ConfigError naming the ids the training split does not hold."""
+    if not cfg.oversample_objects or cfg.oversample_factor == 1.0:
+        return None
+    ids = [int(source.obj_id(i)) for i in range(len(source))]
+    missing = sorted(set(int(o) for o in cfg.oversample_objects) - set(ids))
+    if missing:
+        raise ConfigError(f"oversample_objects {missing}: no training sample of these objects "
+                          f"(the split holds {sorted(set(ids))})")
+    chosen = set(int(o) for o in cfg.oversample_objects)
+    return [cfg.oversample_factor if i in chosen else 1.0 for i in ids]
 
 
 def _init_weights(model, path, objects) -> None:

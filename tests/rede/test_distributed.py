@@ -82,6 +82,38 @@ def test_shards_make_up_the_one_process_batches(n, batch, world):
     assert len(set(tuple(s) for s in merged)) == steps
 
 
+def test_weighted_shards_oversample_and_agree_across_ranks():
+    """With weights, every rank deals out the same weighted draw: an index of weight 4 comes
+    about 4x as often as one of weight 1, one of weight 0 never, and the ranks' shares
+    together are the one draw of the epoch (another epoch, another draw)."""
+    n, world = 400, 2
+    weights = [4.0] * 100 + [1.0] * 200 + [0.0] * 100
+    seed_of = lambda e: epoch_seed(3, e, 0)   # noqa: E731
+    samplers = [ShardSampler(list(range(n)), world, r, seed_of, weights=weights)
+                for r in range(world)]
+    draws = []
+    for epoch in (0, 1):
+        for s in samplers:
+            s.set_epoch(epoch)
+        shares = [list(s) for s in samplers]
+        assert all(len(sh) == n // world for sh in shares)
+        order = [i for pair in zip(*shares) for i in pair]
+        draws.append(order)
+        heavy = sum(i < 100 for i in order) / 100
+        light = sum(100 <= i < 300 for i in order) / 200
+        assert not any(i >= 300 for i in order)
+        assert 2.5 < heavy / light < 6.0
+    assert draws[0] != draws[1]
+    # the same seed draws the same order again (resumable)
+    again = ShardSampler(list(range(n)), world, 0, seed_of, weights=weights)
+    again.set_epoch(1)
+    assert list(again) == draws[1][0::2]
+    with pytest.raises(DistributedError, match="weights"):
+        ShardSampler(list(range(3)), 1, 0, seed_of, weights=[1.0, -1.0, 1.0])
+    with pytest.raises(DistributedError, match="weights"):
+        ShardSampler(list(range(3)), 1, 0, seed_of, weights=[1.0, 1.0])
+
+
 def test_global_batch_must_split_evenly():
     assert local_batch_size(16, 1) == 16 and local_batch_size(16, 4) == 4
     with pytest.raises(ConfigError, match="global batch"):

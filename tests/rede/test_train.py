@@ -20,7 +20,15 @@ from rede.data import BOPFrameSource
 from rede.evaluate import evaluate
 from rede.keypoints import load_object_table
 from rede.network import NetworkConfig, REDENet
-from rede.train import SceneSubset, TrainConfig, learning_rate, split_scenes, train
+from rede.train import (
+    SceneSubset,
+    TrainConfig,
+    build_datasets,
+    learning_rate,
+    oversample_weights,
+    split_scenes,
+    train,
+)
 from tests import REPO
 from tests.fixtures import rede as fixtures_rede
 
@@ -81,7 +89,7 @@ def test_run_folder_log_and_best_checkpoint(trained):
 
 def test_resume_after_interruption_matches_straight_run(root, tmp_path):
     cfg = fixtures_rede.tiny_config(epochs=3, pose_loss_start_epoch=2, max_steps_per_epoch=3)
-    straight = train(cfg, root, fixtures_rede.SPLIT, tmp_path / "straight", progress=False)
+    train(cfg, root, fixtures_rede.SPLIT, tmp_path / "straight", progress=False)
 
     def interrupt(epoch, row):
         if epoch == 1:
@@ -285,3 +293,45 @@ def test_init_from_starts_a_new_run_from_a_checkpoints_weights(trained, root, tm
     wide = dataclasses.replace(cfg, network=dataclasses.replace(cfg.network, head_dims=(24,)))
     with pytest.raises(UserError, match="init-from"):
         train(wide, root, fixtures_rede.SPLIT, tmp_path / "bad", progress=False)
+
+
+class _Objects:
+    """A frame source stand-in: only the per-sample object ids."""
+    def __init__(self, ids):
+        self.ids = ids
+
+    def __len__(self):
+        return len(self.ids)
+
+    def obj_id(self, i):
+        return self.ids[i]
+
+
+def test_oversample_weights_follow_the_chosen_objects():
+    src = _Objects([1, 6, 2, 6, 1, 3])
+    assert oversample_weights(TrainConfig(), src) is None
+    assert oversample_weights(TrainConfig(oversample_objects=[6], oversample_factor=1.0),
+                              src) is None
+    w = oversample_weights(TrainConfig(oversample_objects=[6, 1], oversample_factor=3.0), src)
+    assert w == [3.0, 3.0, 1.0, 3.0, 3.0, 1.0]
+    with pytest.raises(ConfigError, match=r"oversample_objects \[9\]"):
+        oversample_weights(TrainConfig(oversample_objects=[9], oversample_factor=2.0), src)
+    with pytest.raises(ConfigError, match="oversample_factor"):
+        TrainConfig(oversample_objects=[1], oversample_factor=0.0)
+
+
+def test_training_oversamples_the_chosen_objects(root, tmp_path):
+    """``train`` checks the ids against its split (an id the split lacks is an error before
+    any step), weights the chosen object's samples, and trains with the weighted sampler."""
+    cfg = fixtures_rede.tiny_config(epochs=1, max_steps_per_epoch=2,
+                                    oversample_objects=[999], oversample_factor=2.0)
+    with pytest.raises(ConfigError, match="999"):
+        train(cfg, root, fixtures_rede.SPLIT, tmp_path / "bad", progress=False)
+    src = BOPFrameSource(root, fixtures_rede.SPLIT)
+    first = int(src.obj_id(0))
+    cfg = dataclasses.replace(cfg, oversample_objects=[first], oversample_factor=50.0)
+    _, train_ds, _, _ = build_datasets(cfg, root, fixtures_rede.SPLIT)
+    w = oversample_weights(cfg, train_ds.source)
+    ids = [int(train_ds.source.obj_id(i)) for i in range(len(train_ds))]
+    assert len(set(ids)) > 1 and w == [50.0 if i == first else 1.0 for i in ids]
+    assert train(cfg, root, fixtures_rede.SPLIT, tmp_path / "ok", progress=False)
