@@ -717,11 +717,11 @@ def oversample_weights(cfg: TrainConfig, source) -> list[float] | None:
     if not cfg.oversample_objects or cfg.oversample_factor == 1.0:
         return None
     ids = [int(source.obj_id(i)) for i in range(len(source))]
-    missing = sorted(set(int(o) for o in cfg.oversample_objects) - set(ids))
+    chosen = set(int(o) for o in cfg.oversample_objects)
+    missing = sorted(chosen - set(ids))
     if missing:
         raise ConfigError(f"oversample_objects {missing}: no training sample of these objects "
                           f"(the split holds {sorted(set(ids))})")
-    chosen = set(int(o) for o in cfg.oversample_objects)
     return [cfg.oversample_factor if i in chosen else 1.0 for i in ids]
 
 

@@ -327,10 +327,9 @@ def test_training_oversamples_the_chosen_objects(root, tmp_path):
                                     oversample_objects=[999], oversample_factor=2.0)
     with pytest.raises(ConfigError, match="999"):
         train(cfg, root, fixtures_rede.SPLIT, tmp_path / "bad", progress=False)
-    src = BOPFrameSource(root, fixtures_rede.SPLIT)
-    first = int(src.obj_id(0))
-    cfg = dataclasses.replace(cfg, oversample_objects=[first], oversample_factor=50.0)
     _, train_ds, _, _ = build_datasets(cfg, root, fixtures_rede.SPLIT)
+    first = int(train_ds.source.obj_id(0))
+    cfg = dataclasses.replace(cfg, oversample_objects=[first], oversample_factor=50.0)
     w = oversample_weights(cfg, train_ds.source)
     ids = [int(train_ds.source.obj_id(i)) for i in range(len(train_ds))]
     assert len(set(ids)) > 1 and w == [50.0 if i == first else 1.0 for i in ids]
