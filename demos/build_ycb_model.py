@@ -5,13 +5,19 @@
 Stages (each resumes where an interrupted run stopped; all settings in configs/ycb_sim/):
 1. ``rede datagen`` the training split (seed 1000) and a held-out test split of heavy clutter
    (6-10 objects per scene, seed 3000);
-2. ``rede train`` the light estimator (configs/ycb_sim/train.yaml, one torch thread),
-   resuming the run committed in ``checkpoints/ycb_light/run/`` when there is one, then
-   fine-tune it twice with the confidence loss (:data:`FINETUNES`, each ``--init-from`` the
+2. ``rede train`` the light estimator (:data:`RUN`: configs/ycb_sim/train_confidence.yaml,
+   one torch thread), resuming the run committed in ``checkpoints/ycb_light/confstart_run/``
+   when there is one, then the fine-tunes of :data:`FINETUNES` (each ``--init-from`` the
    last.pt of the stage before);
-3. ``rede train-refiner`` the iterative refiner on the estimator's poses;
-4. ``rede eval`` and ``rede eval --ablation`` on the test split; the checkpoint, its configs
-   and the report (JSON and plots) are copied to ``checkpoints/ycb_light/``.
+3. ``rede train-refiner`` the iterative refiner on the estimator's poses (``--skip-refiner``:
+   the estimator alone, as shipped);
+4. ``rede eval`` and ``rede eval --ablation`` on the test split; the checkpoint (the last
+   stage's final epoch, without its optimiser state), its configs and the report (JSON and
+   plots) are copied to ``checkpoints/ycb_light/``.
+
+Training runs in this process on one thread; on a multi-core machine the same stages run
+faster under ``torchrun --standalone --nproc_per_node=2 -m rede.cli train ...`` with the
+options this script prints (the sample order and global batch are the same).
 """
 from __future__ import annotations
 
@@ -23,9 +29,11 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs" / "ycb_sim"
+#: The recipe's training run: (run folder under --runs, config, the run folder committed
+#: under --ship that a fresh clone resumes).
+RUN = ("ycb_sim_confstart", "train_confidence.yaml", "confstart_run")
 #: The fine-tunes after the recipe's run, in order: (run folder under --runs, config).
-FINETUNES = (("ycb_sim_conf", "finetune_confidence.yaml"),
-             ("ycb_sim_conf2", "finetune_confidence_2.yaml"))
+FINETUNES: tuple[tuple[str, str], ...] = ()
 
 
 def rede(*args) -> None:
@@ -36,16 +44,16 @@ def rede(*args) -> None:
         raise SystemExit(f"rede {args[0]} failed with exit code {rc}")
 
 
-def seed_run(run: Path, committed: Path) -> None:
-    """Start ``run`` from the training run committed beside the shipped model
-    (``checkpoints/ycb_light/run/``: last.pt, log.csv, config.yaml), when ``run`` has no
-    checkpoint of its own and the committed one was trained with the recipe's config: a
-    fresh clone, on any machine, then resumes the training where it was committed."""
+def seed_run(run: Path, committed: Path, config: Path) -> None:
+    """Start ``run`` from the training run committed beside the shipped model (``committed``:
+    last.pt, log.csv, config.yaml), when ``run`` has no checkpoint of its own and the
+    committed one was trained with ``config``: a fresh clone, on any machine, then resumes
+    the training where it was committed."""
     import yaml
 
     if (run / "last.pt").is_file() or not (committed / "last.pt").is_file():
         return
-    want = yaml.safe_load((CONFIGS / "train.yaml").read_text())
+    want = yaml.safe_load(config.read_text())
     have = yaml.safe_load((committed / "config.yaml").read_text())
     differ = [k for k, v in want.items() if k not in ("epochs", "num_workers") and
               (have.get(k) != v if not isinstance(v, dict)
@@ -61,10 +69,13 @@ def seed_run(run: Path, committed: Path) -> None:
 
 
 def main(argv=None) -> int:
+    from rede.checkpoint import inference_copy
     from rede.core.logs import configure_logging
     configure_logging()
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--objects", default=os.environ.get("REDE_YCB_DIR"), required="REDE_YCB_DIR" not in os.environ,
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--objects", default=os.environ.get("REDE_YCB_DIR"),
+                   required="REDE_YCB_DIR" not in os.environ,
                    help="YCB objects folder (default: $REDE_YCB_DIR)")
     p.add_argument("--data", type=Path, default=REPO / "data" / "ycb_sim", help="data set folder")
     p.add_argument("--runs", type=Path, default=REPO / "runs", help="training runs folder")
@@ -78,12 +89,13 @@ def main(argv=None) -> int:
     for split in ("train", "test"):
         rede("datagen", "--config", CONFIGS / f"datagen_{split}.yaml", "--objects", a.objects,
              "--out", a.data, "--resume")
-    est_run, ref_run = a.runs / "ycb_sim", a.runs / "ycb_sim_refiner"
-    seed_run(est_run, a.ship / "run")
+    name, config, committed = RUN
+    est_run, ref_run = a.runs / name, a.runs / "ycb_sim_refiner"
+    seed_run(est_run, a.ship / committed, CONFIGS / config)
     train_args = ["--data", a.data, "--split", "train", "--out", est_run, "--config",
-                  CONFIGS / "train.yaml", "--threads", "1"]
+                  CONFIGS / config, "--threads", "1"]
     rede("train", *train_args, *(["--resume"] if (est_run / "last.pt").is_file() else []))
-    # the fine-tunes with the confidence loss, each from the weights before (docs/learning.md)
+    # the fine-tunes, each from the weights before (docs/learning.md)
     prev = est_run
     for name, config in FINETUNES:
         ft_run = a.runs / name
@@ -92,16 +104,16 @@ def main(argv=None) -> int:
         rede("train", *ft_args, *(["--resume"] if (ft_run / "last.pt").is_file()
                                   else ["--init-from", prev / "last.pt"]))
         prev = ft_run
-    ckpt = prev / "best.pt"
+    # the final epoch: the end of the cosine schedule, reproducible from the committed run
+    # (best.pt picks among epochs whose validation figures differ by less than their noise)
+    ckpt = prev / "last.pt"
     if not a.skip_refiner:
         ref_args = ["--data", a.data, "--split", "train", "--ckpt", ckpt, "--out", ref_run,
                     "--config", CONFIGS / "refiner.yaml", "--threads", "1"]
         rede("train-refiner", *ref_args, *(["--resume"] if (ref_run / "last.pt").is_file() else []))
         ckpt = ref_run / "refined.pt"
     a.ship.mkdir(parents=True, exist_ok=True)
-    shipped = a.ship / "model.pt"
-    shutil.copyfile(ckpt, shipped.with_suffix(".pt.tmp"))
-    os.replace(shipped.with_suffix(".pt.tmp"), shipped)
+    shipped = inference_copy(ckpt, a.ship / "model.pt")
     for cfg in CONFIGS.glob("*.yaml"):
         shutil.copyfile(cfg, a.ship / cfg.name)
     report = a.ship / "report"

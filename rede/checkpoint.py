@@ -161,6 +161,23 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return state
 
 
+def inference_copy(src: str | Path, dst: str | Path) -> Path:
+    """Write ``dst``: the checkpoint ``src`` without what only resuming needs (the
+    optimiser state and ``extra["grad_scaler"]``), so a run's ``last.pt`` ships at the size
+    of its ``best.pt``.  Weights, object table, configs, epoch, step and history are kept;
+    written atomically.  Returns ``dst``."""
+    state = load_checkpoint(src)
+    state["optimizer"] = None
+    state["extra"] = {k: v for k, v in dict(state.get("extra") or {}).items()
+                      if k != "grad_scaler"}
+    dst = Path(dst)
+    with atomic_path(dst) as tmp, open(tmp, "wb") as f:
+        torch.save(state, f)
+        f.flush()
+        os.fsync(f.fileno())
+    return dst
+
+
 def has_refiner(state: Mapping) -> bool:
     """Whether a loaded checkpoint holds a refiner (see the module docstring)."""
     return state.get("refiner") is not None

@@ -27,23 +27,26 @@ def test_shipped_config_loads(path):
     assert cfg is not None
 
 
-def _build_script_finetunes():
-    """``FINETUNES`` of demos/build_ycb_model.py, the fine-tunes the rebuild runs."""
+def _build_script():
+    """demos/build_ycb_model.py as a module (its ``RUN`` and ``FINETUNES``)."""
     import importlib.util
     path = CONFIGS.parent / "demos" / "build_ycb_model.py"
     spec = importlib.util.spec_from_file_location("build_ycb_model", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    return module.FINETUNES
+    return module
 
 
-def test_the_fine_tunes_are_the_recipe_with_the_confidence_loss():
+def test_the_rebuild_runs_the_recipe_with_the_confidence_and_pose_losses():
     from rede.train import TrainConfig
-    recipe = build_config(TrainConfig, None, CONFIGS / "ycb_sim" / "train.yaml")
-    finetunes = _build_script_finetunes()
-    assert finetunes
-    for _, name in finetunes:
-        ft = build_config(TrainConfig, None, CONFIGS / "ycb_sim" / name)
-        assert ft.loss.confidence_weight > 0 and recipe.loss.confidence_weight == 0
+    script = _build_script()
+    name, config, committed = script.RUN
+    recipe = build_config(TrainConfig, None, CONFIGS / "ycb_sim" / config)
+    assert recipe.loss.confidence_weight > 0 and recipe.loss.use_pose_loss
+    assert 0 < recipe.pose_loss_start_epoch < recipe.epochs and recipe.init_from is None
+    committed_cfg = CONFIGS.parent / "checkpoints" / "ycb_light" / committed / "config.yaml"
+    assert committed_cfg.is_file(), "the committed run folder the rebuild resumes"
+    for _, ft_name in script.FINETUNES:
+        ft = build_config(TrainConfig, None, CONFIGS / "ycb_sim" / ft_name)
         assert ft.network == recipe.network and ft.data.crop_size == recipe.data.crop_size
-        assert ft.pose_loss_start_epoch == 0 and ft.init_from is None
+        assert ft.init_from is None            # --init-from the stage before, on the command line

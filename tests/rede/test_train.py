@@ -9,6 +9,7 @@ import torch
 
 from rede.checkpoint import (
     CheckpointError,
+    inference_copy,
     load_checkpoint,
     object_table_from_dict,
     object_table_to_dict,
@@ -197,6 +198,22 @@ def test_checkpoint_round_trip(saved):
         np.testing.assert_array_equal(o.sym_discrete, r.sym_discrete)
     assert object_table_to_dict(table)[2]["sym_continuous"] == [[[0.0, 0.0, 1.0], [0.0, 0.0, 0.0]]]
     assert not list(path.parent.glob(".*tmp"))   # no temporary file left behind
+
+
+def test_inference_copy_drops_the_optimiser_and_keeps_the_rest(saved, tmp_path):
+    path, model, _, objects = saved
+    copy = inference_copy(path, tmp_path / "shipped.pt")
+    state, orig = load_checkpoint(copy), load_checkpoint(path)
+    assert orig["optimizer"] is not None and state["optimizer"] is None
+    assert copy.stat().st_size < path.stat().st_size
+    for k in ("epoch", "step", "history", "config", "network", "extra"):
+        assert state[k] == orig[k], k
+    for k, v in model.state_dict().items():
+        assert torch.equal(state["model"][k], v)
+    assert object_table_from_dict(state["objects"]).obj_ids == objects.obj_ids
+    with pytest.raises(CheckpointError, match="missing.pt"):
+        inference_copy(tmp_path / "missing.pt", tmp_path / "out.pt")
+    assert not (tmp_path / "out.pt").exists()
 
 
 def test_checkpoint_errors_name_the_file(saved, tmp_path):
