@@ -8,6 +8,11 @@ The network runs once over the samples; then the pose is solved from its keypoin
 - larger banks: the minimal fits plus every fit on ``K - j`` keypoints for each given ``j``
   and the fit on all K (``--drop 1 2`` adds the leave-one-out and leave-two-out fits), scored
   and weighted the same way;
+- other scorings of the minimal bank (``--scoring``), each on all scene and model points:
+  ``mean`` (the paper's, without subsets), ``trunc:T`` (distances capped at T metres),
+  ``median``, ``inlier:T`` (the fraction of scene points farther than T), and ``colour:L``
+  (the mean distance to the dense textured surface samples minus L metres times the colour
+  correlation of the points within 1 cm, as :mod:`rede.multistart` verifies hypotheses);
 - the **oracle pick**: the candidate of the bank (minimal fits + the all-K fit) with the
   smallest ADD(-S) error, an upper bound on what any scoring of this bank can reach.
 
@@ -49,8 +54,10 @@ def bank(model_kps: torch.Tensor, kps: torch.Tensor, sizes) -> tuple[torch.Tenso
 
 def network_outputs(pe, dataset, indices, batch_size: int) -> list[dict]:
     """Run the network once over ``indices`` of ``dataset`` -> per batch {points, offsets,
-    conf, obj_id, symmetric, R, t, model_kps, model_points}."""
+    conf, obj_id, symmetric, R, t, model_kps, model_points, colours (B, N, 3) in [0, 1]}."""
+    from rede.data import IMAGENET_MEAN, IMAGENET_STD
     from rede.evaluate import EvalItems, collate_eval
+    from rede.multistart import observed_colours
 
     loader = torch.utils.data.DataLoader(EvalItems(dataset, indices), batch_size=batch_size,
                                          collate_fn=collate_eval)
@@ -63,8 +70,11 @@ def network_outputs(pe, dataset, indices, batch_size: int) -> list[dict]:
                 continue
             obj_id = torch.as_tensor(b["obj_id"])
             out = pe.model(b["rgb"], b["points"], b["choose"], pe.head_index(obj_id))
+            colours = observed_colours(b["rgb"].float(), b["choose"],
+                                       torch.tensor(IMAGENET_MEAN), torch.tensor(IMAGENET_STD))
             batches.append(dict(points=b["points"], offsets=out["offsets"], conf=out["conf"],
                                 obj_id=obj_id, R=b["R"].double(), t=b["t"].double(),
+                                colours=colours,
                                 symmetric=torch.tensor([pe.objects[int(o)].symmetric
                                                         for o in obj_id]),
                                 model_kps=pe.keypoints(obj_id).float(),
@@ -102,7 +112,61 @@ def score(pe, batches, solve) -> dict:
             "ms_per_object": 1000 * seconds / max(1, len(samples["obj_id"]))}
 
 
-def solvers(pe, drops, seed: int):
+def scoring(pe, spec: str):
+    """``solve(batch) -> (R, t)``: the minimal bank weighted by the scoring ``spec`` (see the
+    module docstring), all scene points, all model points (``colour:L``: the dense surface
+    samples the checkpoint carries)."""
+    from scipy.spatial import cKDTree
+
+    from rede.doe import _aggregate, aggregate_keypoints, pose_weights, solver_bank
+    from rede.geometry import inverse_transform_points, nearest_neighbors
+    from rede.multistart import colour_features, weighted_correlation
+
+    kind, _, arg = spec.partition(":")
+    value = float(arg) if arg else None
+    if kind not in ("mean", "trunc", "median", "inlier", "colour") or \
+            (kind in ("trunc", "inlier", "colour")) != (value is not None):
+        raise SystemExit(f"--scoring {spec!r}: want mean, median, trunc:T, inlier:T or colour:L")
+    surfaces = {}
+
+    def surface(obj_id: int):
+        if obj_id not in surfaces:
+            o = pe.objects[obj_id]
+            if o.surface_points is None or o.surface_colours is None:
+                raise SystemExit(f"--scoring colour: object {obj_id} has no surface colours")
+            surfaces[obj_id] = (cKDTree(o.surface_points),
+                                torch.from_numpy(o.surface_colours.astype(np.float64) / 255))
+        return surfaces[obj_id]
+
+    def solve(b):
+        kps = aggregate_keypoints(b["points"], b["offsets"], b["conf"],
+                                  weighted=pe.settings.doe_keypoints)
+        Rc, tc = solver_bank(b["model_kps"], kps)
+        Bn, C = Rc.shape[:2]
+        N = b["points"].shape[1]
+        local = inverse_transform_points(Rc, tc, b["points"].unsqueeze(1))   # (B, C, N, 3)
+        if kind == "colour":
+            res = torch.zeros(Bn, C, dtype=torch.float64)
+            observed = colour_features(b["colours"].double())
+            for i in range(Bn):
+                tree, cols = surface(int(b["obj_id"][i]))
+                d, j = tree.query(local[i].reshape(-1, 3).double().numpy())
+                d = torch.from_numpy(d).view(C, N)
+                model_cols = colour_features(cols[torch.from_numpy(j).view(C, N)])
+                corr = weighted_correlation(observed[i].expand(C, N, 3), model_cols,
+                                            (d < 0.01).double())
+                res[i] = d.mean(-1) - value * corr
+        else:
+            d = nearest_neighbors(local.reshape(Bn, C * N, 3), b["model_points"])[0].view(Bn, C, N)
+            res = {"mean": lambda: d.mean(-1), "median": lambda: d.median(-1).values,
+                   "trunc": lambda: d.clamp(max=value).mean(-1),
+                   "inlier": lambda: (d > value).float().mean(-1) * value}[kind]()
+        res = res.to(Rc.dtype)
+        return _aggregate(Rc, tc, res, pose_weights(res, pe.settings.temperature))
+    return solve
+
+
+def solvers(pe, drops, seed: int, scorings=()):
     """{name: solve(batch) -> (R, t)} of the compared pose solvers."""
     from rede import metrics
     from rede.doe import (
@@ -158,6 +222,8 @@ def solvers(pe, drops, seed: int):
         sizes = (3, *sorted({K - j for j in range(1, d + 1)}), K)
         n = sum(len(list(itertools.combinations(range(K), k))) for k in sizes)
         out[f"DOE, sizes {sizes} ({n} fits)"] = larger(sizes)
+    for spec in scorings:
+        out[f"DOE, minimal bank, scored by {spec}, all points"] = scoring(pe, spec)
     out["oracle pick among the minimal fits + all-K fit"] = oracle
     return out
 
@@ -176,6 +242,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--drop", type=int, nargs="*", default=[1, 2],
                    help="larger banks to compare: minimal fits + fits on K-1..K-j keypoints "
                         "+ the all-K fit, one bank per j")
+    p.add_argument("--scoring", nargs="*", default=[], metavar="SPEC",
+                   help="other scorings of the minimal bank: mean, median, trunc:T, inlier:T "
+                        "(T metres), colour:L (L metres per unit of colour correlation)")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--seed", type=int, default=0, help="run seed (validation scenes, subsets)")
     args = p.parse_args(argv)
@@ -203,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
           f"(no refiner, no ICP)")
     print(f"{'pose solver':52s} {'ADD-S AUC':>9s} {'ADD(-S) AUC':>11s} {'<0.1d':>6s} "
           f"{'rot med':>7s} {'ms/obj':>6s}")
-    for name, solve in solvers(pe, args.drop, args.seed).items():
+    for name, solve in solvers(pe, args.drop, args.seed, args.scoring).items():
         r = score(pe, batches, solve)
         print(f"{name:52s} {r['adds_auc']:9.2f} {r['add_s_auc']:11.2f} "
               f"{r['add_s_below_01d']:6.2f} {r['rot_median_deg']:7.1f} {r['ms_per_object']:6.1f}",
