@@ -118,8 +118,14 @@ def scoring(pe, spec: str):
     samples the checkpoint carries)."""
     from scipy.spatial import cKDTree
 
-    from rede.doe import _aggregate, aggregate_keypoints, pose_weights, solver_bank
-    from rede.geometry import inverse_transform_points, nearest_neighbors
+    from rede.doe import (
+        _aggregate,
+        aggregate_keypoints,
+        candidate_point_distances,
+        pose_weights,
+        solver_bank,
+    )
+    from rede.geometry import inverse_transform_points
     from rede.multistart import colour_features, weighted_correlation
 
     kind, _, arg = spec.partition(":")
@@ -144,8 +150,8 @@ def scoring(pe, spec: str):
         Rc, tc = solver_bank(b["model_kps"], kps)
         Bn, C = Rc.shape[:2]
         N = b["points"].shape[1]
-        local = inverse_transform_points(Rc, tc, b["points"].unsqueeze(1))   # (B, C, N, 3)
         if kind == "colour":
+            local = inverse_transform_points(Rc, tc, b["points"].unsqueeze(1))   # (B, C, N, 3)
             res = torch.zeros(Bn, C, dtype=torch.float64)
             observed = colour_features(b["colours"].double())
             for i in range(Bn):
@@ -157,7 +163,7 @@ def scoring(pe, spec: str):
                                             (d < 0.01).double())
                 res[i] = d.mean(-1) - value * corr
         else:
-            d = nearest_neighbors(local.reshape(Bn, C * N, 3), b["model_points"])[0].view(Bn, C, N)
+            d = candidate_point_distances(Rc, tc, b["model_points"], b["points"])
             res = {"mean": lambda: d.mean(-1), "median": lambda: d.median(-1).values,
                    "trunc": lambda: d.clamp(max=value).mean(-1),
                    "inlier": lambda: (d > value).float().mean(-1) * value}[kind]()

@@ -121,6 +121,11 @@ def save_checkpoint(path: str | Path, model: torch.nn.Module,
             "model": {k: v.detach().cpu() for k, v in refiner.state_dict().items()},
             "config": _plain(dataclasses.asdict(refiner.cfg))},
     }
+    return _write_state(state, path)
+
+
+def _write_state(state: dict, path: Path) -> Path:
+    """``torch.save`` ``state`` to ``path`` atomically (temporary sibling, fsync, rename)."""
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         torch.save(state, f)
         f.flush()
@@ -170,12 +175,7 @@ def inference_copy(src: str | Path, dst: str | Path) -> Path:
     state["optimizer"] = None
     state["extra"] = {k: v for k, v in dict(state.get("extra") or {}).items()
                       if k != "grad_scaler"}
-    dst = Path(dst)
-    with atomic_path(dst) as tmp, open(tmp, "wb") as f:
-        torch.save(state, f)
-        f.flush()
-        os.fsync(f.fileno())
-    return dst
+    return _write_state(state, Path(dst))
 
 
 def has_refiner(state: Mapping) -> bool:

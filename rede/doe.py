@@ -169,11 +169,22 @@ def candidate_residuals(R: Tensor, t: Tensor, model_points: Tensor, scene_points
     points.  Differentiable w.r.t. R, t and both clouds (the argmin is piecewise constant; the
     distance is recomputed exactly from the chosen pair).
     """
+    return candidate_point_distances(R, t, model_points, scene_points, chunk_elements,
+                                     backend).mean(-1)
+
+
+def candidate_point_distances(R: Tensor, t: Tensor, model_points: Tensor,
+                              scene_points: Tensor, chunk_elements: int = CHUNK_ELEMENTS,
+                              backend: str = "auto") -> Tensor:
+    """Per scene point, the distance to the nearest model point under each candidate pose:
+    R (B, C, 3, 3), t (B, C, 3), model_points (B, M, 3), scene_points (B, N, 3) -> (B, C, N)
+    metres, whose mean over N is :func:`candidate_residuals` (same backends, same gradient);
+    for other reductions of the same distances."""
     Bn, C = R.shape[:2]
     N = scene_points.shape[-2]
     local = inverse_transform_points(R, t, scene_points.unsqueeze(1))   # (B, C, N, 3)
     d, _ = nearest_neighbors(local.reshape(Bn, C * N, 3), model_points, chunk_elements, backend)
-    return d.view(Bn, C, N).mean(-1)
+    return d.view(Bn, C, N)
 
 
 def pose_weights(residuals: Tensor, temperature: float = DEFAULT_TEMPERATURE) -> Tensor:

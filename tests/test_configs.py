@@ -40,7 +40,7 @@ def _build_script():
 def test_the_rebuild_runs_the_recipe_with_the_confidence_and_pose_losses():
     from rede.train import TrainConfig
     script = _build_script()
-    name, config, committed = script.RUN
+    _, config, committed = script.RUN
     recipe = build_config(TrainConfig, None, CONFIGS / "ycb_sim" / config)
     assert recipe.loss.confidence_weight > 0 and recipe.loss.use_pose_loss
     assert 0 < recipe.pose_loss_start_epoch < recipe.epochs and recipe.init_from is None
