@@ -80,6 +80,18 @@ class SuctionConfig:
         "help": "extra clearance (m) the cup's path keeps from observed points, on top of "
                 "the pick's: the simulated neighbours' convex parts stand proud of what the "
                 "camera sees"})
+    observed_seal: bool = field(default=True, metadata={
+        "help": "planning re-seats suction grasps on the target's observed surface and runs "
+                "first those whose observed patch passes the seal test (seat_on_observed); "
+                "the others stay as a fallback"})
+    observed_window: float = field(default=0.015, metadata={
+        "help": "observed points this far (m) before or behind a grasp's rim plane take part "
+                "in its observed seal test: room for the pose error along the approach"})
+    seat_shift: float = field(default=0.008, metadata={
+        "help": "the observed seal test may move a grasp's axis across the surface by up to "
+                "this much (m) to find a patch that seals"})
+    seal_checks: int = field(default=200, metadata={
+        "help": "most ranked suction candidates tested on the observed surface per pick"})
     max_approach_angle_deg: float = field(default=50.0, metadata={
         "help": "largest angle between a suction approach and straight down, degrees"})
     lever_scale: float = field(default=0.05, metadata={
@@ -94,6 +106,9 @@ class SuctionConfig:
                 prefix=p)
         require(self, "count1", "max_simulated", prefix=p)
         require(self, "count", "candidates", prefix=p)
+        require(self, "positive", "observed_window", prefix=p)
+        require(self, "non_negative", "seat_shift", prefix=p)
+        require(self, "count1", "seal_checks", prefix=p)
         require(self, "fraction", "hold_safety", prefix=p)
         if self.stem_half > self.radius:
             raise ConfigError(f"suction stem_half ({self.stem_half}) must not exceed the rim "
@@ -215,6 +230,70 @@ def seal_holds(points: np.ndarray, normals: np.ndarray, radius: float, stroke: f
     coef, *_ = np.linalg.lstsq(A, heights, rcond=None)
     resid = heights - A @ coef
     return float(resid.max() - resid.min()) <= flatness
+
+
+def _observed_patch(P: np.ndarray, radius: float, flatness: float, max_normal_angle: float,
+                    sectors: int, min_points: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """The plane (centroid (3,), unit normal (3,) facing -z) of the observed points ``P``
+    (N, 3, TCP frame, already within the window) under a rim of ``radius`` on the z axis, or
+    None when they would not seal (see :func:`seat_on_observed`)."""
+    P = P[np.hypot(P[:, 0], P[:, 1]) <= radius]
+    if len(P) < max(min_points, 3):
+        return None
+    outer = P[np.hypot(P[:, 0], P[:, 1]) >= 0.8 * radius]     # the rim, as in seal_holds
+    sector = ((np.arctan2(outer[:, 1], outer[:, 0]) + np.pi) / (2 * np.pi) * sectors).astype(int)
+    if len(np.unique(np.minimum(sector, sectors - 1))) < sectors:
+        return None
+    c = P.mean(0)
+    n = np.linalg.svd(P - c, full_matrices=False)[2][2]
+    if n[2] > 0:
+        n = -n                                    # the normal that faces the cup (-z side)
+    lo, hi = np.percentile((P - c) @ n, [5, 95])
+    if hi - lo > flatness or -n[2] < np.cos(max_normal_angle):
+        return None
+    return c, n
+
+
+def seat_on_observed(T_world_grasp: np.ndarray, observed: np.ndarray, radius: float,
+                     flatness: float, max_normal_angle: float, sectors: int = 12,
+                     window: float = 0.015, min_points: int = 12, max_shift: float = 0.0,
+                     shift_step: float = 0.002) -> np.ndarray | None:
+    """One suction grasp (4, 4) re-seated on the target's *observed* surface, or None when
+    no observed patch near it would seal.
+
+    A grasp placed by an estimated pose lands a few millimetres off, which puts the rim over
+    a face's edge or tilts it against the face: the bellows take up neither.  The camera sees
+    the true surface, so the patch is tested there, as Dex-Net-style planners test suction on
+    the point cloud.  The ``observed`` points (N, 3, world, the target's own mask) within
+    ``radius`` of the grasp's axis and ``window`` m of its rim plane must number at least
+    ``min_points``, cover every one of ``sectors`` sectors of the rim (0.8 to 1.0 x
+    ``radius``, as :func:`seal_holds`), depart
+    from their least-squares plane by at most ``flatness`` (5th to 95th percentile, so that
+    depth noise is not a step) and face the cup within ``max_normal_angle`` (rad).  When the
+    patch on the grasp's own axis fails, axes moved across it by up to ``max_shift`` (a grid
+    of ``shift_step``, nearest first) are tried.  The grasp returned has +z against the
+    passing plane's normal, the rim's centre where the (moved) axis meets that plane, and x
+    the old x made orthogonal to the new axis (metres, radians)."""
+    T = np.asarray(T_world_grasp, float)
+    P = (np.asarray(observed, float).reshape(-1, 3) - T[:3, 3]) @ T[:3, :3]   # TCP frame
+    P = P[(np.hypot(P[:, 0], P[:, 1]) <= radius + max_shift) & (np.abs(P[:, 2]) <= window)]
+    k = int(np.floor(max_shift / shift_step + 1e-9)) if max_shift > 0 and shift_step > 0 else 0
+    grid = np.arange(-k, k + 1) * shift_step
+    shifts = np.array([(x, y, 0.0) for x in grid for y in grid if np.hypot(x, y) <= max_shift + 1e-12])
+    for d in shifts[np.argsort(np.linalg.norm(shifts, axis=1), kind="stable")]:
+        plane = _observed_patch(P - d, radius, flatness, max_normal_angle, sectors, min_points)
+        if plane is None:
+            continue
+        c, n = plane
+        z = -n
+        x = np.array([1.0, 0.0, 0.0]) - z[0] * z
+        x /= np.linalg.norm(x)
+        origin = d + np.array([0.0, 0.0, float(c @ n) / n[2]])   # the axis meets the plane
+        out = np.eye(4)
+        out[:3, :3] = T[:3, :3] @ np.column_stack([x, np.cross(z, x), z])
+        out[:3, 3] = T[:3, :3] @ origin + T[:3, 3]
+        return out
+    return None
 
 
 def _frames_against(points: np.ndarray, normals: np.ndarray) -> np.ndarray:

@@ -20,7 +20,11 @@ on a handle that the estimate put where nothing is seen), are dropped; the best 
 translation that aligns the estimated model's camera-facing surface near its pads with the
 target's observed points there (:func:`refine_grasp_offset`, at most ``refine_shift``), since
 a narrow pinch is lost to a few millimetres of error at a handle or rim that the pose's
-overall fit does not show.
+overall fit does not show.  Suction grasps are instead re-seated on the target's observed
+surface (:func:`sim.grasp.suction.seat_on_observed`): those whose observed patch, or one
+within ``seat_shift`` of it, passes the seal test run first, squared to that patch; the
+bellows take up neither a rim over an edge nor a tilt, which is what a few millimetres and
+degrees of pose error make of a grasp placed by the estimate.
 
 Execution (:meth:`PickTask.execute`): pre-grasp ``pregrasp_distance`` back along the approach
 (the floating hand is put there, the arm moves there), approach, close, lift ``lift_height``
@@ -289,7 +293,8 @@ class PickTask:
         estimated pose) and the ``camera`` position (3,) too, the chosen grasp is moved by
         :func:`refine_grasp_offset` (``refine_shift``), unless the moved hand would hit the
         scene; ``counts["refined_mm"]`` says by how much.  ``effector`` "suction" checks the
-        cup's boxes instead of the hand's (no refinement: the bellows take up the error)."""
+        cup's boxes instead of the hand's and, with ``target_cloud``, runs first the grasps
+        re-seated on the observed surface (:meth:`_seat_suction`; ``counts["observed_seal"]``)."""
         cfg = self.cfg
         gripper = self.geometries[effector]
         if effector == "suction":
@@ -321,8 +326,14 @@ class PickTask:
             if cfg.require_support:
                 idx, supported = idx[supported], None
         idx = idx[rank_grasps(T[idx], np.asarray(scores)[idx], supported)]
+        seated: dict[int, np.ndarray] = {}
+        if effector == "suction" and target_cloud is not None and self.suction.observed_seal:
+            idx = self._seat_suction(idx, T, target_cloud, cloud, gripper, max_angle, floor,
+                                     margin, seated, counts)
 
         def refined(i: int) -> np.ndarray:
+            if i in seated:
+                return seated[i]
             if target_surface is None or camera is None or target_cloud is None \
                     or cfg.refine_shift <= 0:
                 return T[i]
@@ -349,6 +360,35 @@ class PickTask:
                     robot.can_reach(p, self.reach_tolerance, allow_flip=False) for p in (pre, lift)):
                 return Plan(goal, counts, float(W[i]), effector)
         return Plan(None, counts)
+
+    def _seat_suction(self, idx: np.ndarray, T: np.ndarray, target_cloud: np.ndarray,
+                      cloud: np.ndarray, cup, max_angle_deg: float, floor: float,
+                      margin: float, seated: dict, counts: dict) -> np.ndarray:
+        """The ranked suction candidates ``idx`` with those that seal on the target's observed
+        surface first, in their order: up to ``max_reach_checks`` of the first
+        ``seal_checks`` are re-seated by :func:`sim.grasp.suction.seat_on_observed` (the
+        re-seated grasp must still pass the approach, floor and collision checks); their
+        poses go into ``seated`` (index -> (4, 4)), ``counts["observed_seal"]`` says how
+        many.  The others follow unchanged, as a fallback."""
+        from sim.grasp.suction import seat_on_observed
+        s = self.suction
+        found = []
+        for i in idx[:s.seal_checks]:
+            moved = seat_on_observed(T[i], target_cloud, s.radius, s.flatness,
+                                     np.radians(s.max_normal_angle_deg), s.sectors,
+                                     s.observed_window, max_shift=s.seat_shift)
+            if moved is None or approach_angles(moved[None])[0] > np.radians(max_angle_deg) \
+                    or hand_below(moved[None], floor, cup)[0] \
+                    or hand_hits_points(moved[None], cloud, cup, cup.width,
+                                        self.cfg.pregrasp_distance, margin)[0]:
+                continue
+            seated[int(i)] = moved
+            found.append(int(i))
+            if len(found) >= self.cfg.max_reach_checks:
+                break
+        counts["observed_seal"] = len(found)
+        rest = [int(i) for i in idx if int(i) not in seated]
+        return np.asarray(found + rest, int)
 
     # ---- execution
     def _touching(self, robot, obj_id: int) -> bool:

@@ -192,6 +192,38 @@ def test_a_grasp_where_the_target_is_not_seen_is_not_run(env):
     assert task.plan(T[None], np.ones(1), np.zeros((0, 3))).T_world_grasp is not None   # no check
 
 
+def test_a_suction_grasp_is_reseated_on_the_observed_face(env):
+    """A cup grasp that the estimate put 4 mm above a face, tilted 10 degrees and with its
+    rim 5 mm over the face's edge is run squared to the face as observed, its rim on it; a
+    grasp whose target is seen nowhere near stays as it was (the fallback)."""
+    env.reset(seed=0)
+    task = env.task
+    top = task.support.surface_z + 0.05
+    x, y = np.meshgrid(np.arange(-0.03, 0.03 + 1e-9, 0.002), np.arange(-0.03, 0.03 + 1e-9, 0.002))
+    face = np.column_stack([x.ravel(), y.ravel(), np.full(x.size, top)])
+    a = np.radians(10.0)
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0]) @ np.array(
+        [[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    T[:3, 3] = (0.03 - 0.012 + 0.005, 0.0, top + 0.004)
+    plan = task.plan(T[None], np.ones(1), np.zeros((0, 3)), target_cloud=face,
+                     effector="suction")
+    G = plan.T_world_grasp
+    assert plan.counts["observed_seal"] == 1 and G is not None
+    np.testing.assert_allclose(G[:3, 2], [0.0, 0.0, -1.0], atol=1e-6)
+    assert abs(G[2, 3] - top) < 1e-6 and G[0, 3] < T[0, 3] - 0.001
+    # a 6 mm step under the rim wherever it may move: not re-seated, run as it was
+    step = face.copy()
+    step[step[:, 0] > 0, 2] -= 0.006
+    T2 = T.copy()
+    T2[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T2[:3, 3] = (0.0, 0.0, top)
+    kept = task.plan(T2[None], np.ones(1), np.zeros((0, 3)), target_cloud=step,
+                     effector="suction")
+    assert kept.counts["observed_seal"] == 0
+    np.testing.assert_allclose(kept.T_world_grasp, T2)
+
+
 def test_bad_actions_fail_cleanly(env):
     obs, info = env.reset(seed=1)
     oid = int(obs["ids"][0])
@@ -274,6 +306,9 @@ def test_suction_env_passes_check_env_and_labels_its_failures(ycb_dir, cache_dir
         oid = int(obs["ids"][0])
         T = info["true_poses"][oid].copy()
         T[:3, 3] += 0.05 * np.array([1.0, 1.0, 0.0]) / np.sqrt(2)
+        # without the re-seating on the observed surface, which can move a grasp that the
+        # wrong pose put near the box's face onto it
+        base.task.suction.observed_seal = False
         obs, reward, term, trunc, info = env.step({"obj_id": oid, "pose": T})
         assert reward == 0.0 and info["failure"] in FAILURES
         assert info["failure"] not in ("missed", "slipped")      # the cup's own labels

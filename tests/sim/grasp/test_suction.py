@@ -19,6 +19,7 @@ from sim.grasp.suction import (
     SuctionGeometry,
     sample_suction_grasps,
     seal_holds,
+    seat_on_observed,
 )
 from sim.scene.objects import ObjectSpec
 
@@ -72,6 +73,70 @@ def test_tilt_and_curvature_limits():
         P, N = disc(radius=0.0085 if radius < 0.01 else 0.03,
                     z=lambda x, y, r=radius: r - np.sqrt(np.maximum(r ** 2 - x ** 2, 0)))
         assert seals(P, N) is ok, radius
+
+
+def grid_face(x0=-0.04, x1=0.04, y0=-0.04, y1=0.04, step=0.002, z=0.0):
+    """Observed points (N, 3) of a face z = ``z`` over a rectangle, on a 2 mm grid (the
+    planner's target cloud spacing)."""
+    x, y = np.meshgrid(np.arange(x0, x1 + 1e-9, step), np.arange(y0, y1 + 1e-9, step))
+    return np.column_stack([x.ravel(), y.ravel(), np.full(x.size, z)])
+
+
+def cup_at(origin, tilt_deg=0.0):
+    """A cup pose (4, 4) at ``origin``, approaching along +z turned ``tilt_deg`` about x."""
+    a = np.radians(tilt_deg)
+    T = np.eye(4)
+    T[:3, :3] = [[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]]
+    T[:3, 3] = origin
+    return T
+
+
+def seat(T, P, **kw):
+    args = dict(radius=R, flatness=0.003, max_normal_angle=np.radians(20))
+    args.update(kw)
+    return seat_on_observed(T, P, **args)
+
+
+def test_seat_on_observed_moves_the_rim_onto_the_seen_face_and_squares_it():
+    face = grid_face()
+    # 5 mm short of the face and tilted 12 degrees: seated on it, axis along the normal
+    out = seat(cup_at([0.003, -0.002, -0.005], 12.0), face)
+    assert out is not None
+    np.testing.assert_allclose(out[:3, 2], [0, 0, 1], atol=1e-6)
+    assert abs(out[2, 3]) < 1e-6                          # the rim centre lies on the face
+    np.testing.assert_allclose(out[:3, :3] @ out[:3, :3].T, np.eye(3), atol=1e-9)
+    # the rim centre stays on the old axis when the patch there seals
+    T = cup_at([0.003, -0.002, -0.005], 12.0)
+    s = (0 - T[2, 3]) / T[2, 2]
+    np.testing.assert_allclose(out[:3, 3], T[:3, 3] + s * T[:3, 2], atol=1e-6)
+
+
+def test_seat_on_observed_refuses_what_would_not_seal_and_shifts_off_an_edge():
+    face = grid_face()
+    # a rim half over the face's edge (x = 0.04): no seal where it is ...
+    T = cup_at([0.035, 0.0, 0.0])
+    assert seat(T, face) is None
+    # ... unless it may move across the face: then it moves inwards, by less than the
+    # whole overhang, to where the seal test on the true (dense) face holds
+    out = seat(T, face, max_shift=0.008)
+    assert out is not None
+    moved = out[:3, 3] - T[:3, 3]
+    assert 0.002 <= -moved[0] <= 0.007 and abs(moved[1]) < 1e-9 and abs(moved[2]) < 1e-9
+    dense = grid_face(step=0.0005)
+    normals = np.tile([0.0, 0.0, -1.0], (len(dense), 1))
+    assert not seals((dense - T[:3, 3]) @ T[:3, :3], normals)
+    assert seals((dense - out[:3, 3]) @ out[:3, :3], normals @ out[:3, :3])
+    # a step of 6 mm under the rim, a steep face, too few points, a window that misses it
+    step = face.copy()
+    step[step[:, 0] > 0, 2] += 0.006
+    assert seat(cup_at([0.0, 0.0, 0.0]), step) is None
+    assert seat(cup_at([0.0, 0.0, 0.0], 30.0), face) is None
+    assert seat(cup_at([0.0, 0.0, 0.0]), face[::40]) is None
+    assert seat(cup_at([0.0, 0.0, -0.03]), face) is None
+    # depth noise of 0.5 mm is not a step
+    rng = np.random.default_rng(0)
+    noisy = face + np.column_stack([np.zeros((len(face), 2)), rng.normal(0, 5e-4, len(face))])
+    assert seat(cup_at([0.0, 0.0, 0.0]), noisy) is not None
 
 
 def test_seal_grasps_on_a_box_face_its_faces_away_from_the_edges():
