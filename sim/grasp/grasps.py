@@ -459,6 +459,10 @@ def grasp_cache_path(spec: ObjectSpec, cache_dir: Path | None = None,
     if settings["effector"] == "jaw":         # jaw sets keep the keys they had before suction
         settings.pop("effector")
         settings.pop("suction")
+    else:                                     # how planning uses a set is not part of it
+        from sim.grasp.suction import PLANNING_ONLY
+        for name in PLANNING_ONLY:
+            settings["suction"].pop(name)
     h.update(json.dumps({"scale": spec.scale, "mass": spec.mass, "cfg": settings},
                         sort_keys=True).encode())
     tag = "" if cfg.effector == "jaw" else f"-{cfg.effector}"

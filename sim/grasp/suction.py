@@ -37,6 +37,10 @@ pybullet = import_pybullet()  # without its banner on stderr
 OPEN, SEALED = 0.0, 1.0
 
 
+#: SuctionConfig fields that only planning reads: they leave the grasp sets' cache keys alone
+PLANNING_ONLY = ("observed_seal", "observed_window", "seat_shift", "seal_checks")
+
+
 @dataclass
 class SuctionConfig:
     """The cup, its seal and its vacuum."""

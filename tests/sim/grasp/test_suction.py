@@ -265,3 +265,6 @@ def test_suction_grasp_set_is_built_cached_and_keyed_apart_from_the_jaws(box, ca
         box, cache_dir, GraspConfig(n_candidates=300, suction=dict(radius=0.02)))
     assert grasp_cache_path(box, cache_dir, GraspConfig(**{**FAST, "suction": dict(
         max_simulated=6, radius=0.015)})) != path
+    # how planning re-seats a set's grasps is not part of its key
+    suction = dict(FAST["suction"], observed_seal=False, seat_shift=0.002)
+    assert grasp_cache_path(box, cache_dir, GraspConfig(**{**FAST, "suction": suction})) == path
