@@ -328,8 +328,9 @@ class PickTask:
         idx = idx[rank_grasps(T[idx], np.asarray(scores)[idx], supported)]
         seated: dict[int, np.ndarray] = {}
         if effector == "suction" and target_cloud is not None and self.suction.observed_seal:
+            need = cfg.max_reach_checks if robot is not None and hasattr(robot, "solve") else 1
             idx = self._seat_suction(idx, T, target_cloud, cloud, gripper, max_angle, floor,
-                                     margin, seated, counts)
+                                     margin, seated, counts, need)
 
         def refined(i: int) -> np.ndarray:
             if i in seated:
@@ -363,13 +364,14 @@ class PickTask:
 
     def _seat_suction(self, idx: np.ndarray, T: np.ndarray, target_cloud: np.ndarray,
                       cloud: np.ndarray, cup, max_angle_deg: float, floor: float,
-                      margin: float, seated: dict, counts: dict) -> np.ndarray:
+                      margin: float, seated: dict, counts: dict, need: int) -> np.ndarray:
         """The ranked suction candidates ``idx`` with those that seal on the target's observed
-        surface first, in their order: up to ``max_reach_checks`` of the first
-        ``seal_checks`` are re-seated by :func:`sim.grasp.suction.seat_on_observed` (the
-        re-seated grasp must still pass the approach, floor and collision checks); their
-        poses go into ``seated`` (index -> (4, 4)), ``counts["observed_seal"]`` says how
-        many.  The others follow unchanged, as a fallback."""
+        surface first, in their order: up to ``need`` of the first ``seal_checks`` (one for
+        the floating cup, ``max_reach_checks`` for the arm) are re-seated by
+        :func:`sim.grasp.suction.seat_on_observed` (the re-seated grasp must still pass the
+        approach, floor and collision checks); their poses go into ``seated`` (index ->
+        (4, 4)), ``counts["observed_seal"]`` says how many.  The others follow unchanged, as
+        a fallback."""
         from sim.grasp.suction import seat_on_observed
         s = self.suction
         found = []
@@ -384,7 +386,7 @@ class PickTask:
                 continue
             seated[int(i)] = moved
             found.append(int(i))
-            if len(found) >= self.cfg.max_reach_checks:
+            if len(found) >= need:
                 break
         counts["observed_seal"] = len(found)
         rest = [int(i) for i in idx if int(i) not in seated]
