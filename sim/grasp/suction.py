@@ -194,6 +194,13 @@ class SuctionGeometry:
         return centers[:, None] + signs[None] * halves[:, None]
 
 
+def _rim_sectors(P: np.ndarray, sectors: int) -> np.ndarray:
+    """(N,) int: which of ``sectors`` equal angular sectors about the z axis each of the
+    points ``P`` (N, 3) falls in."""
+    k = ((np.arctan2(P[:, 1], P[:, 0]) + np.pi) / (2 * np.pi) * sectors).astype(int)
+    return np.minimum(k, sectors - 1)
+
+
 def seal_holds(points: np.ndarray, normals: np.ndarray, radius: float, stroke: float,
                flatness: float, max_normal_angle: float, sectors: int = 12,
                behind: float = 0.004) -> bool:
@@ -220,8 +227,7 @@ def seal_holds(points: np.ndarray, normals: np.ndarray, radius: float, stroke: f
     if norm == 0 or -mean[2] / norm < np.cos(max_normal_angle):
         return False
     rim = disc & (rho >= 0.8 * radius)
-    sector = ((np.arctan2(P[rim, 1], P[rim, 0]) + np.pi) / (2 * np.pi) * sectors).astype(int)
-    sector = np.minimum(sector, sectors - 1)
+    sector = _rim_sectors(P[rim], sectors)
     heights = np.full(sectors, np.inf)
     np.minimum.at(heights, sector, P[rim, 2])
     if not np.all(np.isfinite(heights)):
@@ -244,9 +250,8 @@ def _observed_patch(P: np.ndarray, radius: float, flatness: float, max_normal_an
     P = P[np.hypot(P[:, 0], P[:, 1]) <= radius]
     if len(P) < max(min_points, 3):
         return None
-    outer = P[np.hypot(P[:, 0], P[:, 1]) >= 0.8 * radius]     # the rim, as in seal_holds
-    sector = ((np.arctan2(outer[:, 1], outer[:, 0]) + np.pi) / (2 * np.pi) * sectors).astype(int)
-    if len(np.unique(np.minimum(sector, sectors - 1))) < sectors:
+    rim = P[np.hypot(P[:, 0], P[:, 1]) >= 0.8 * radius]       # the rim, as in seal_holds
+    if len(np.unique(_rim_sectors(rim, sectors))) < sectors:
         return None
     c = P.mean(0)
     n = np.linalg.svd(P - c, full_matrices=False)[2][2]
