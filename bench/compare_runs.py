@@ -1,33 +1,23 @@
 """Print the per-epoch validation rows of two or more training runs side by side (markdown).
 
 Reads each run's ``log.csv`` (:class:`rede.train.RunLog`: one ``epoch`` row per epoch with the
-``val_*`` columns) and prints one table row per epoch with the chosen metric of every run, and
-the difference of each run from the first. Used for paired runs, such as the loss ablation's
+``val_*`` columns, :func:`rede.plots.epoch_rows`) and prints one table row per epoch with the
+chosen metric of every run, and the difference of each run from the first; ``--plot PNG`` draws
+the same columns as curves. Used for paired runs, such as the loss ablation's
 twin (the same recipe with and without the pose loss)::
 
     python bench/compare_runs.py checkpoints/ycb_light/confstart_run runs/ycb_sim_twin_nopose \\
-        --names "pose loss from 13" "no pose loss" --metrics val_add_s_auc val_rot_median_deg
+        --names "pose loss from 13" "no pose loss" --metrics val_add_s_auc val_rot_median_deg \\
+        --plot out/twin.png --mark-epoch 13
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 from pathlib import Path
 
-
-def epoch_rows(run: Path) -> dict[int, dict[str, str]]:
-    """The last ``epoch`` row of each epoch in ``run/log.csv``, keyed by the 1-based epoch."""
-    path = run / "log.csv" if run.is_dir() else run
-    if not path.is_file():
-        raise SystemExit(f"{path}: no log.csv")
-    rows: dict[int, dict[str, str]] = {}
-    with path.open(newline="") as f:
-        for row in csv.DictReader(f):
-            if row.get("kind") == "epoch":
-                rows[int(row["epoch"]) + 1] = row
-    return rows
+from rede.plots import epoch_rows, plot_training_curves
 
 
 def table(runs: list[dict[int, dict[str, str]]], names: list[str], metrics: list[str]) -> str:
@@ -53,15 +43,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--names", nargs="+", help="one label per run (default: the folder names)")
     p.add_argument("--metrics", nargs="+", default=["val_add_s_auc", "val_rot_median_deg"],
                    help="log.csv columns to show (default: ADD(-S) AUC and rotation median)")
+    p.add_argument("--plot", type=Path, help="also draw the columns as curves into this PNG")
+    p.add_argument("--mark-epoch", type=int, help="dashed line at this epoch on the plot")
     a = p.parse_args(argv)
     names = a.names or [r.name for r in a.runs]
     if len(names) != len(a.runs):
         p.error(f"--names has {len(names)} labels for {len(a.runs)} runs")
-    runs = [epoch_rows(r) for r in a.runs]
+    try:
+        runs = [epoch_rows(r) for r in a.runs]
+    except (FileNotFoundError, ValueError) as e:
+        p.error(str(e))
     missing = [m for m in a.metrics if not any(m in row for r in runs for row in r.values())]
     if missing:
         p.error(f"no such log.csv column(s): {', '.join(missing)}")
     print(table(runs, names, a.metrics))
+    if a.plot:
+        print(f"wrote {plot_training_curves(dict(zip(names, runs)), a.metrics, a.plot, a.mark_epoch)}")
     return 0
 
 
