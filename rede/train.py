@@ -20,6 +20,7 @@ random rotation on the same samples).
 
 Run folder ``RUN``: ``config.yaml`` (the full configuration), ``log.csv`` (one ``step`` row
 every ``log_every`` steps, one ``epoch`` row per epoch with the validation metrics),
+``curves.png`` (loss and validation figures against the epoch, redrawn after each epoch),
 ``last.pt`` after every epoch and ``best.pt`` at the best validation ADD(-S) AUC
 (:mod:`rede.checkpoint`, written atomically), TensorBoard events under ``tb/`` when
 ``tensorboard`` is on and the package is installed.
@@ -891,8 +892,32 @@ def _end_epoch(run: _Run, epoch: int, row: dict, t0: float) -> bool:
         if improved:
             save_checkpoint(run.best_path, run.model, None, epoch + 1, config_dict, run.objects,
                             {"best_metric": "val_add_s_auc"}, step=run.step, history=run.history)
+        write_curves(run.log.path)
     dist.barrier()                      # the checkpoints are on disk for everyone
     return improved
+
+
+#: ``log.csv`` columns drawn into ``RUN/curves.png`` after each epoch (those with values).
+CURVE_COLUMNS = ("loss", "val_add_s_auc", "val_rot_median_deg", "val_kp_spread_ratio")
+
+
+def write_curves(log_csv: Path, columns: tuple[str, ...] = CURVE_COLUMNS) -> Path | None:
+    """``curves.png`` beside ``log_csv``: its epoch rows' loss and validation figures against
+    the epoch (:func:`rede.plots.plot_training_curves`), so that a run's progress can be looked
+    at instead of read. A plotting failure only warns: it must not stop a training run.
+    -> the PNG's path, or None when nothing was drawn."""
+    from rede.plots import epoch_rows, plot_training_curves, training_curve
+
+    try:
+        rows = epoch_rows(log_csv)
+        cols = [c for c in columns if training_curve(rows, c)[0].size]
+        if not cols:
+            return None
+        return plot_training_curves({Path(log_csv).parent.name: rows}, cols,
+                                    Path(log_csv).parent / "curves.png")
+    except Exception as e:             # noqa: BLE001 - a plot is never worth a lost run
+        logger.warning("could not draw the training curves of %s: %s", log_csv, e)
+        return None
 
 
 def _epoch_summary(row: dict, epoch: int, epochs: int) -> str:

@@ -49,3 +49,15 @@ def test_plot_training_curves_writes_a_png(tmp_path):
     out = plot_training_curves({"a": a, "b": b}, ["val_add_s_auc", "loss"], tmp_path / "c.png",
                                mark_epoch=2)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_training_writes_curves_and_a_bad_log_only_warns(tmp_path, caplog):
+    from rede.train import write_curves
+
+    run = _log(tmp_path, "0,1,epoch,0.4,55.0\n1,2,epoch,0.3,\n", "run")
+    assert write_curves(run / "log.csv") == run / "curves.png"
+    assert (run / "curves.png").is_file()
+    bad = tmp_path / "bad.csv"
+    bad.write_text("a,b\n1,2\n")
+    assert write_curves(bad) is None
+    assert "bad.csv" in caplog.text

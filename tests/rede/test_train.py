@@ -64,6 +64,7 @@ def test_loss_decreases_and_adds_accuracy_rises(root, trained, tmp_path):
 def test_run_folder_log_and_best_checkpoint(trained):
     out, result = trained
     assert (out / "config.yaml").is_file() and result["last"] == out / "last.pt"
+    assert (out / "curves.png").read_bytes()[:4] == b"\x89PNG"
     assert result["best"] == out / "best.pt" and result["best"].is_file()
     with open(out / "log.csv", newline="") as f:
         rows = list(csv.DictReader(f))
