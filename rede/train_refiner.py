@@ -23,7 +23,8 @@ objects) before refinement (the DOE pose; the estimator is frozen, so computed o
 after it: ADD-S AUC, ADD(-S) AUC, ADD-S < 2 cm and the mean ADD(-S) in metres.
 
 Run folder ``RUN2``: ``config.yaml``, ``log.csv`` (:class:`rede.train.RunLog`: ``step`` rows
-every ``log_every`` steps, an ``epoch`` row per epoch), ``last.pt`` after every epoch (the
+every ``log_every`` steps, an ``epoch`` row per epoch), ``curves.png`` (loss and validation
+ADD(-S) AUC before and after refinement per epoch), ``last.pt`` after every epoch (the
 estimator, the refiner and its optimiser, for ``--resume``) and ``refined.pt``: ONE
 inference checkpoint holding estimator and refiner (state dicts, both configurations, the
 object table; :mod:`rede.checkpoint`, written atomically, readable with
@@ -68,12 +69,16 @@ from rede.train import (
     epoch_seed,
     learning_rate,
     resolve_device,
+    write_curves,
 )
 
 logger = logging.getLogger(__name__)
 
 #: Fields that may differ between a run and its ``--resume``.
 RESUMABLE_CHANGES = ("epochs", "num_workers", "device", "log_every", "tensorboard")
+#: ``log.csv`` columns drawn into ``RUN2/curves.png`` after each epoch (:func:`rede.train.write_curves`).
+CURVE_COLUMNS = ("loss", "val_doe_add_s_auc", "val_ref_add_s_auc")
+
 LOG_FIELDS = ("epoch", "step", "kind", "lr", "loss", "loss_first", "loss_last", "init_add_s",
               "from_gt", "val_doe_adds_auc", "val_ref_adds_auc", "val_doe_add_s_auc",
               "val_ref_add_s_auc", "val_doe_adds_below_2cm", "val_ref_adds_below_2cm",
@@ -368,6 +373,7 @@ def train_refiner(cfg: RefinerTrainConfig, ckpt: str | Path, data_root: str | Pa
                 save_checkpoint(refined_path, model, None, epoch + 1, est_state["config"],
                                 objects, {**extra, "best_metric": "val_ref_add_s_auc"},
                                 step=step, history=history, refiner=refiner)
+            write_curves(log.path, CURVE_COLUMNS)
             if progress:
                 msg = (f"refiner epoch {epoch + 1}/{cfg.epochs}: train ADD(-S) "
                        f"{row['init_add_s']:.4f} -> {row['loss_last']:.4f} m, lr {lr:.2e}")

@@ -84,6 +84,7 @@ def test_train_refiner_writes_one_loadable_checkpoint(root, ckpt, refined):
 
 
 def test_log_records_margin_and_validation_before_and_after(refined):
+    assert (refined / "curves.png").read_bytes()[:4] == b"\x89PNG"
     with open(refined / "log.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     est = [r for r in rows if r["kind"] == "estimator"]
