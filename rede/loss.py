@@ -41,7 +41,6 @@ from torch import Tensor
 
 from rede.geometry import nearest_neighbors, safe_norm
 
-
 #: Added to the confidences' sum in :func:`confidence_loss` (bounds its gradient).
 CONFIDENCE_EPS = 1e-4
 

@@ -370,7 +370,7 @@ def load_ycbv_models(models: Path, obj_ids=None, n_model_points: int = 500, n_fp
             if wanted is None or obj_id in wanted:
                 found[obj_id] = (_read_xyz(sub / "points.xyz"), None, sym)
     if not found:
-        raise YCBVFormatError(f"no YCB-Video models" + ("" if wanted is None else
+        raise YCBVFormatError("no YCB-Video models" + ("" if wanted is None else
                                                         f" of objects {wanted}")
                               + f" (<name>/points.xyz, objects.json with google_16k meshes, "
                                 f"or models/models_info.json) in {models}")

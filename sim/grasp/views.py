@@ -31,7 +31,7 @@ def robot_items(client, body: int) -> list[SceneItem]:
     as scene items the renderer draws (kind "distractor")."""
     items = []
     for v in client.getVisualShapeData(body):
-        link, geom, scale, path = v[1], v[2], v[3], v[4].decode()
+        link, scale, path = v[1], v[3], v[4].decode()
         if not path or not Path(path).is_file():
             continue
         if link < 0:
