@@ -9,7 +9,9 @@ iteration with ADD (ADD-S for symmetric objects) against the ground truth.  A fr
 ``perturb_fraction`` of each batch starts instead from the ground truth perturbed by up to
 ``perturb_rot_deg`` / ``perturb_trans_m`` (:func:`rede.refiner.perturb_poses`), so the refiner
 also learns to leave good poses alone and sees errors of all sizes (samples whose DOE pose is
-not finite always do).
+not finite always do).  Training samples come from the split's crop cache
+(:func:`rede.train.split_crop_cache`, ``crop_cache``: the one the estimator's run built, so
+each frame is decoded once, not once per object and epoch).
 
 DenseFusion starts the refiner once the estimator's validation ADD(-S) falls below
 ``refiner.refine_margin`` (0.013 m on YCB-Video).  Here the refiner is trained when asked
@@ -75,7 +77,8 @@ from rede.train import (
 logger = logging.getLogger(__name__)
 
 #: Fields that may differ between a run and its ``--resume``.
-RESUMABLE_CHANGES = ("epochs", "num_workers", "device", "log_every", "tensorboard")
+RESUMABLE_CHANGES = ("epochs", "num_workers", "device", "log_every", "tensorboard", "crop_cache",
+                     "crop_cache_dir")
 #: ``log.csv`` columns drawn into ``RUN2/curves.png`` after each epoch (:func:`rede.train.write_curves`).
 CURVE_COLUMNS = ("loss", "val_doe_add_s_auc", "val_ref_add_s_auc")
 
@@ -121,6 +124,11 @@ class RefinerTrainOptions:
     device: str = field(default="auto", metadata={"help": "cpu, cuda or auto"})
     max_steps_per_epoch: Optional[int] = field(default=None, metadata={
         "help": "stop each epoch after this many steps (None: whole split)"})
+    crop_cache: bool = field(default=True, metadata={
+        "help": "draw the training samples from the split's crop cache (rede.crop_cache, the "
+                "one rede train builds; ground-truth masks only) instead of decoding frames"})
+    crop_cache_dir: Optional[str] = field(default=None, metadata={
+        "help": "where the crop cache lives (default: $REDE_CACHE_DIR/crops)"})
     log_every: int = field(default=10, metadata={"help": "log.csv row every N steps"})
     tensorboard: bool = field(default=False, metadata={
         "help": "also write TensorBoard events (when tensorboard is installed)"})
@@ -194,13 +202,14 @@ def train_refiner(cfg: RefinerTrainConfig, ckpt: str | Path, data_root: str | Pa
     from rede.core.bop import atomic_write_bytes
     from rede.core.logs import progress_bar
     from rede.data import worker_init_fn
+    from rede.distributed import Dist
     from rede.refiner import (
         PoseRefiner,
         perturb_poses,
         refiner_distances,
         train_refiner_step,
     )
-    from rede.train import TrainConfig, build_datasets
+    from rede.train import TrainConfig, build_datasets, split_crop_cache
 
     ckpt, data_root, out_dir = Path(ckpt), Path(data_root), Path(out_dir)
     last_path, refined_path = out_dir / LAST_NAME, out_dir / REFINED_NAME
@@ -237,11 +246,14 @@ def train_refiner(cfg: RefinerTrainConfig, ckpt: str | Path, data_root: str | Pa
         val_split=cfg.val_split if cfg.val_split is not None else est_cfg.get("val_split"),
         val_fraction=cfg.val_fraction if cfg.val_fraction is not None
         else float(est_cfg.get("val_fraction", 0.1)),
-        data=data_cfg)
+        data=data_cfg, num_workers=cfg.num_workers, crop_cache_dir=cfg.crop_cache_dir)
     data_objects, train_ds, val_ds, val_desc = build_datasets(split_cfg, data_root, split)
     if data_objects.obj_ids != objects.obj_ids:
         raise UserError(f"the objects of {data_root} {data_objects.obj_ids} are not those of "
                         f"the estimator {ckpt} {objects.obj_ids}")
+    if cfg.crop_cache and data_cfg.mask_source == "gt":     # the estimator run's cache
+        train_ds.use_crop_cache(split_crop_cache(split_cfg, data_root, split, train_ds.source,
+                                                 Dist(), progress))
 
     torch.manual_seed(cfg.seed)
     refiner = PoseRefiner(cfg.refiner).to(device)

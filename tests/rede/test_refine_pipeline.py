@@ -83,6 +83,23 @@ def test_train_refiner_writes_one_loadable_checkpoint(root, ckpt, refined):
     assert last["optimizer"] is not None and last["epoch"] == 2
 
 
+def test_refiner_trains_from_the_split_crop_cache(root, ckpt, tmp_path):
+    """The training samples come from the split's crop cache (built here in a fresh folder);
+    with crop_cache off nothing is cached and training still runs."""
+    caches = tmp_path / "crops"
+    on = train_refiner(tiny_refiner_config(epochs=1, max_steps_per_epoch=3,
+                                           crop_cache_dir=str(caches)),
+                       ckpt, root, SPLIT, tmp_path / "on", progress=False)
+    built = sorted(p.name for p in caches.iterdir())
+    assert len(built) == 1 and built[0].startswith("crops_")
+    off = train_refiner(tiny_refiner_config(epochs=1, max_steps_per_epoch=3, crop_cache=False,
+                                            crop_cache_dir=str(tmp_path / "none")),
+                        ckpt, root, SPLIT, tmp_path / "off", progress=False)
+    assert not (tmp_path / "none").exists()
+    for result in (on, off):
+        assert np.isfinite(result["history"][-1]["loss"]) and result["step"] == 3
+
+
 def test_log_records_margin_and_validation_before_and_after(refined):
     assert (refined / "curves.png").read_bytes()[:4] == b"\x89PNG"
     with open(refined / "log.csv", newline="") as f:
