@@ -121,6 +121,12 @@ class RefinerTrainOptions:
         "help": "perturbed ground truth: rotation error uniform in [0, this] degrees"})
     perturb_trans_m: float = field(default=0.02, metadata={
         "help": "perturbed ground truth: translation error uniform in [0, this] metres"})
+    max_init_error: Optional[float] = field(default=None, metadata={
+        "help": "estimator poses farther than this from the truth (ADD(-S), metres) start "
+                "from perturbed ground truth instead: a local refiner cannot undo a flipped "
+                "rotation, and those samples' large errors would swamp the loss (DenseFusion "
+                "trains its refiner only once the estimator is within refine_margin); None: "
+                "keep every estimator pose"})
     device: str = field(default="auto", metadata={"help": "cpu, cuda or auto"})
     max_steps_per_epoch: Optional[int] = field(default=None, metadata={
         "help": "stop each epoch after this many steps (None: whole split)"})
@@ -139,6 +145,9 @@ class RefinerTrainOptions:
             raise ConfigError(f"perturb_fraction must be in [0, 1], got {self.perturb_fraction}")
         if self.perturb_rot_deg < 0 or self.perturb_trans_m < 0:
             raise ConfigError("perturb_rot_deg and perturb_trans_m must be >= 0")
+        if self.max_init_error is not None and not self.max_init_error > 0:
+            raise ConfigError(f"max_init_error must be > 0 (metres) or None, got "
+                              f"{self.max_init_error}")
 
 
 @dataclass
@@ -340,6 +349,11 @@ def train_refiner(cfg: RefinerTrainConfig, ckpt: str | Path, data_root: str | Pa
                                        pert_gen)
                 use_gt = (torch.rand(B, generator=pert_gen) < cfg.perturb_fraction).to(device)
                 use_gt |= ~(torch.isfinite(R0).flatten(1).all(1) & torch.isfinite(t0_).all(1))
+                if cfg.max_init_error is not None:
+                    with torch.no_grad():
+                        far = refiner_distances(R0, t0_, b["R"], b["t"], b["model_points"],
+                                                b["symmetric"])
+                    use_gt |= ~(far <= cfg.max_init_error)      # NaN counts as far
                 R0 = torch.where(use_gt.view(B, 1, 1), Rp, R0)
                 t0_ = torch.where(use_gt.view(B, 1), tp, t0_)
                 init = refiner_distances(R0, t0_, b["R"], b["t"], b["model_points"],

@@ -100,6 +100,20 @@ def test_refiner_trains_from_the_split_crop_cache(root, ckpt, tmp_path):
         assert np.isfinite(result["history"][-1]["loss"]) and result["step"] == 3
 
 
+def test_far_estimator_poses_start_from_perturbed_truth(root, ckpt, tmp_path):
+    """max_init_error: estimator poses farther than it start from perturbed ground truth
+    (logged as from_gt); 1 micrometre leaves none of the tiny estimator's poses."""
+    with pytest.raises(ConfigError, match="max_init_error"):
+        tiny_refiner_config(max_init_error=0.0)
+    kw = dict(epochs=1, max_steps_per_epoch=3, perturb_fraction=0.0, val_fraction=0.0)
+    none = train_refiner(tiny_refiner_config(max_init_error=1e-6, **kw), ckpt, root, SPLIT,
+                         tmp_path / "none", progress=False)
+    assert none["history"][-1]["from_gt"] == 1.0
+    every = train_refiner(tiny_refiner_config(max_init_error=10.0, **kw), ckpt, root, SPLIT,
+                          tmp_path / "every", progress=False)
+    assert every["history"][-1]["from_gt"] < 1.0
+
+
 def test_log_records_margin_and_validation_before_and_after(refined):
     assert (refined / "curves.png").read_bytes()[:4] == b"\x89PNG"
     with open(refined / "log.csv", newline="") as f:
