@@ -1,0 +1,34 @@
+epochs: 8
+batch_size: 16
+lr: 0.001
+weight_decay: 0.0
+lr_schedule: cosine
+lr_min: 1.0e-05
+lr_step_epochs: 10
+lr_gamma: 0.3
+num_workers: 1
+seed: 0
+val_split: null
+val_fraction: null
+val_max_samples: 300
+perturb_fraction: 0.5
+perturb_rot_deg: 10.0
+perturb_trans_m: 0.02
+max_init_error: 0.02
+device: auto
+max_steps_per_epoch: 400
+crop_cache: true
+crop_cache_dir: null
+log_every: 10
+tensorboard: false
+refiner:
+  preset: light
+  iterations: 2
+  n_objects: 21
+  emb_dim: 32
+  point_dims: null
+  fusion_dim: null
+  global_dim: null
+  head_dims: null
+  point_scale: 0.1
+  refine_margin: 0.013
