@@ -152,8 +152,8 @@ def runs(tmp_path_factory):
 
 def test_two_processes_write_one_run_folder(runs):
     _, cfg, _, out, proc = runs
-    assert sorted(p.name for p in out.iterdir()) == ["best.pt", "config.yaml", "last.pt",
-                                                      "log.csv"]
+    assert sorted(p.name for p in out.iterdir()) == ["best.pt", "config.yaml", "curves.png",
+                                                      "last.pt", "log.csv"]
     log = (out / "log.csv").read_text().splitlines()
     assert sum(line.startswith("epoch,") for line in log) == 1         # one header
     epochs = [line.split(",")[0] for line in log[1:] if ",epoch," in line]
