@@ -23,6 +23,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                                             "frozen estimator (writes refined.pt)"),
     "eval": ("rede.evaluate", "evaluate a checkpoint on a BOP split or YCB-Video (tables and plots)"),
     "grasp": ("sim.grasp.runner", "clutter-removal episodes: pick success with a pose source"),
+    "curves": ("rede.curves", "training runs' per-epoch figures side by side (markdown) and "
+                              "as curves (PNG)"),
 }
 
 

@@ -148,49 +148,16 @@ def plot_ablation(means: Mapping[str, Mapping[str, Mapping[str, float]]], path: 
     return _save(fig, path)
 
 
-def epoch_rows(log_csv: str | Path) -> dict[int, dict[str, str]]:
-    """The ``epoch`` rows of a training run's ``log.csv`` (:class:`rede.train.RunLog`).
-
-    -> {1-based epoch: row (column -> text, "" where empty)}; the last row of an epoch wins
-    (a resumed run may repeat one). Raises FileNotFoundError naming the file if it is missing,
-    ValueError if it has no ``epoch``/``kind`` columns.
-    """
-    import csv
-
-    path = Path(log_csv)
-    if path.is_dir():
-        path = path / "log.csv"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no training log (log.csv)")
-    rows: dict[int, dict[str, str]] = {}
-    with path.open(newline="") as f:
-        reader = csv.DictReader(f)
-        if not {"epoch", "kind"} <= set(reader.fieldnames or ()):
-            raise ValueError(f"{path}: not a training log (no 'epoch' and 'kind' columns)")
-        for row in reader:
-            if row["kind"] == "epoch":
-                rows[int(row["epoch"]) + 1] = row
-    return rows
-
-
-def training_curve(rows: Mapping[int, Mapping[str, str]], column: str) -> tuple[np.ndarray, np.ndarray]:
-    """(epochs (E,), values (E,)) of one ``log.csv`` column over :func:`epoch_rows`' rows,
-    in epoch order, leaving out epochs where the column is empty."""
-    pts = [(e, float(r[column])) for e, r in sorted(rows.items()) if r.get(column, "") != ""]
-    if not pts:
-        return np.zeros(0, np.int64), np.zeros(0, np.float64)
-    e, v = zip(*pts)
-    return np.asarray(e, np.int64), np.asarray(v, np.float64)
-
-
 def plot_training_curves(runs: Mapping[str, Mapping[int, Mapping[str, str]]], columns: list[str],
                          path: Path, mark_epoch: int | None = None) -> Path:
     """One panel per ``log.csv`` column, one line per run, against the epoch.
 
-    runs: {label: :func:`epoch_rows`}; ``mark_epoch``: a dashed vertical line (e.g. the epoch
-    a loss term starts in one of the runs).
+    runs: {label: :func:`rede.curves.epoch_rows`}; ``mark_epoch``: a dashed vertical line
+    (e.g. the epoch a loss term starts in one of the runs).
     """
     from matplotlib.figure import Figure
+
+    from rede.curves import training_curve
 
     fig = Figure(figsize=(5.0 * len(columns), 3.8))
     for k, column in enumerate(columns):

@@ -906,7 +906,8 @@ def write_curves(log_csv: Path, columns: tuple[str, ...] = CURVE_COLUMNS) -> Pat
     the epoch (:func:`rede.plots.plot_training_curves`), so that a run's progress can be looked
     at instead of read. A plotting failure only warns: it must not stop a training run.
     -> the PNG's path, or None when nothing was drawn."""
-    from rede.plots import epoch_rows, plot_training_curves, training_curve
+    from rede.curves import epoch_rows, training_curve
+    from rede.plots import plot_training_curves
 
     try:
         rows = epoch_rows(log_csv)

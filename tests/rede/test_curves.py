@@ -1,10 +1,13 @@
-"""Training-log curves (rede.plots.epoch_rows / training_curve / plot_training_curves)."""
+"""Training-log curves: rede.curves (epoch_rows, training_curve, compare_table, `rede curves`),
+rede.plots.plot_training_curves and the RUN/curves.png that training writes."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from rede.plots import epoch_rows, plot_training_curves, training_curve
+from rede.cli import main
+from rede.curves import RunLogError, compare_table, epoch_rows, training_curve
+from rede.plots import plot_training_curves
 
 HEADER = "epoch,step,kind,loss,val_add_s_auc\n"
 
@@ -35,12 +38,21 @@ def test_training_curve_skips_empty_cells_and_sorts(tmp_path):
 
 
 def test_epoch_rows_errors_name_the_file(tmp_path):
-    with pytest.raises(FileNotFoundError, match="missing"):
+    with pytest.raises(RunLogError, match="missing"):
         epoch_rows(tmp_path / "missing")
     bad = tmp_path / "bad.csv"
     bad.write_text("a,b\n1,2\n")
-    with pytest.raises(ValueError, match="bad.csv"):
+    with pytest.raises(RunLogError, match="bad.csv"):
         epoch_rows(bad)
+
+
+def test_compare_table_differences_and_gaps(tmp_path):
+    a = epoch_rows(_log(tmp_path, "0,1,epoch,0.4,55.0\n1,2,epoch,0.3,58.0\n", "a"))
+    b = epoch_rows(_log(tmp_path, "0,1,epoch,0.5,56.5\n", "b"))
+    lines = compare_table({"a": a, "b": b}, ["val_add_s_auc", "loss"]).splitlines()
+    assert lines[0].startswith("| epoch | a: val_add_s_auc | b: val_add_s_auc | b - a |")
+    assert lines[2] == "| 1 | 55.00 | 56.50 | +1.50 | 0.40 | 0.50 | +0.10 |"
+    assert lines[3] == "| 2 | 58.00 | - | - | 0.30 | - | - |"
 
 
 def test_plot_training_curves_writes_a_png(tmp_path):
@@ -49,6 +61,19 @@ def test_plot_training_curves_writes_a_png(tmp_path):
     out = plot_training_curves({"a": a, "b": b}, ["val_add_s_auc", "loss"], tmp_path / "c.png",
                                mark_epoch=2)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_rede_curves_command(tmp_path, capsys):
+    a = _log(tmp_path, "0,1,epoch,0.4,55.0\n", "a")
+    b = _log(tmp_path, "0,1,epoch,0.4,57.0\n", "b")
+    png = tmp_path / "out" / "cmp.png"
+    assert main(["curves", str(a), str(b), "--columns", "val_add_s_auc", "--plot", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert "| 1 | 55.00 | 57.00 | +2.00 |" in out and png.is_file()
+    assert main(["curves", str(a), "--columns", "nope"]) == 2
+    assert "nope" in capsys.readouterr().err
+    assert main(["curves", str(a), str(tmp_path / "none")]) == 2
+    assert "no training log" in capsys.readouterr().err
 
 
 def test_training_writes_curves_and_a_bad_log_only_warns(tmp_path, caplog):
