@@ -356,6 +356,18 @@ def split_crop_cache(cfg: TrainConfig, data_root, split: str, source, dist,
     return whole.view(source.refs)
 
 
+def attach_crop_cache(cfg: TrainConfig, data_root, split: str, train_ds, dist,
+                      progress: bool = False) -> bool:
+    """Let ``train_ds`` draw its samples from the split's crop cache (:func:`split_crop_cache`)
+    when ``cfg.crop_cache`` is on and the masks are the ground truth's, the only ones the cache
+    holds. -> whether it does."""
+    if not (cfg.crop_cache and cfg.data.mask_source == "gt"):
+        return False
+    train_ds.use_crop_cache(split_crop_cache(cfg, data_root, split, train_ds.source, dist,
+                                             progress))
+    return True
+
+
 def _stack_transforms(rows, device):
     """Per-object lists of (4, 4) transforms, the identity first -> ((n_obj, S, 4, 4) float32
     identity-padded, (n_obj, S) bool mask of the real rows); (None, None) when every list
@@ -648,9 +660,7 @@ def _open_run(cfg: TrainConfig, data_root, split: str, out_dir: Path, progress: 
     device = dist.device
 
     objects, train_ds, val_ds, val_desc = build_datasets(cfg, data_root, split)
-    if cfg.crop_cache and cfg.data.mask_source == "gt":
-        train_ds.use_crop_cache(split_crop_cache(cfg, data_root, split, train_ds.source,
-                                                 dist, progress))
+    attach_crop_cache(cfg, data_root, split, train_ds, dist, progress)
     K = cfg.data.n_fps_keypoints + 1
     cfg = dataclasses.replace(cfg, network=dataclasses.replace(
         cfg.network, n_objects=len(objects), num_keypoints=K))

@@ -10,7 +10,7 @@ iteration with ADD (ADD-S for symmetric objects) against the ground truth.  A fr
 ``perturb_rot_deg`` / ``perturb_trans_m`` (:func:`rede.refiner.perturb_poses`), so the refiner
 also learns to leave good poses alone and sees errors of all sizes (samples whose DOE pose is
 not finite always do).  Training samples come from the split's crop cache
-(:func:`rede.train.split_crop_cache`, ``crop_cache``: the one the estimator's run built, so
+(:func:`rede.train.attach_crop_cache`, ``crop_cache``: the one the estimator's run built, so
 each frame is decoded once, not once per object and epoch).
 
 DenseFusion starts the refiner once the estimator's validation ADD(-S) falls below
@@ -218,7 +218,7 @@ def train_refiner(cfg: RefinerTrainConfig, ckpt: str | Path, data_root: str | Pa
         refiner_distances,
         train_refiner_step,
     )
-    from rede.train import TrainConfig, build_datasets, split_crop_cache
+    from rede.train import TrainConfig, attach_crop_cache, build_datasets
 
     ckpt, data_root, out_dir = Path(ckpt), Path(data_root), Path(out_dir)
     last_path, refined_path = out_dir / LAST_NAME, out_dir / REFINED_NAME
@@ -255,14 +255,13 @@ def train_refiner(cfg: RefinerTrainConfig, ckpt: str | Path, data_root: str | Pa
         val_split=cfg.val_split if cfg.val_split is not None else est_cfg.get("val_split"),
         val_fraction=cfg.val_fraction if cfg.val_fraction is not None
         else float(est_cfg.get("val_fraction", 0.1)),
-        data=data_cfg, num_workers=cfg.num_workers, crop_cache_dir=cfg.crop_cache_dir)
+        data=data_cfg, num_workers=cfg.num_workers, crop_cache=cfg.crop_cache,
+        crop_cache_dir=cfg.crop_cache_dir)
     data_objects, train_ds, val_ds, val_desc = build_datasets(split_cfg, data_root, split)
     if data_objects.obj_ids != objects.obj_ids:
         raise UserError(f"the objects of {data_root} {data_objects.obj_ids} are not those of "
                         f"the estimator {ckpt} {objects.obj_ids}")
-    if cfg.crop_cache and data_cfg.mask_source == "gt":     # the estimator run's cache
-        train_ds.use_crop_cache(split_crop_cache(split_cfg, data_root, split, train_ds.source,
-                                                 Dist(), progress))
+    attach_crop_cache(split_cfg, data_root, split, train_ds, Dist(), progress)  # the estimator run's
 
     torch.manual_seed(cfg.seed)
     refiner = PoseRefiner(cfg.refiner).to(device)
