@@ -47,6 +47,8 @@ from rede.core.config import (  # noqa: E402
     add_config_arguments,
     from_dict,
     load_yaml,
+    merge_overrides,
+    parse_set_overrides,
     to_dict,
 )
 from sim.grasp.grasps import GraspConfig  # noqa: E402
@@ -131,6 +133,7 @@ def build_demo_config(args: argparse.Namespace) -> DemoConfig:
         data.update(load_yaml(args.config))
     names = {f.name for f in dataclasses.fields(DemoConfig)}
     data.update({k: v for k, v in vars(args).items() if k in names and v is not None})
+    data = merge_overrides(data, parse_set_overrides(getattr(args, "config_set", None)))
     return from_dict(DemoConfig, data, str(args.config or "options"))
 
 

@@ -63,6 +63,7 @@ from rede.core.config import (
     add_config_arguments,
     build_config,
     from_dict,
+    override_config,
     to_dict,
 )
 from rede.core.errors import UserError
@@ -990,9 +991,7 @@ def config_from_args(args) -> TrainConfig:
     last = Path(args.out) / "last.pt"
     if args.resume and args.config is None and last.is_file():
         base = from_dict(TrainConfig, load_checkpoint(last)["config"], str(last))
-        overrides = {k: v for k, v in vars(args).items()
-                     if k in {f.name for f in dataclasses.fields(TrainOptions)} and v is not None}
-        cfg = dataclasses.replace(base, **overrides)
+        cfg = override_config(base, args, TrainOptions, str(last))
     else:
         cfg = build_config(TrainConfig, args, args.config)
     if args.preset is not None:

@@ -58,6 +58,7 @@ from rede.core.config import (
     add_config_arguments,
     build_config,
     from_dict,
+    override_config,
     to_dict,
 )
 from rede.core.errors import UserError
@@ -448,10 +449,7 @@ def config_from_args(args) -> RefinerTrainConfig:
     if args.resume and args.config is None and last.is_file():
         stored = (load_checkpoint(last).get("extra") or {}).get("refiner_train") or {}
         base = from_dict(RefinerTrainConfig, stored, f"{last}: extra.refiner_train")
-        overrides = {k: v for k, v in vars(args).items()
-                     if k in {f.name for f in dataclasses.fields(RefinerTrainOptions)}
-                     and v is not None}
-        cfg = dataclasses.replace(base, **overrides)
+        cfg = override_config(base, args, RefinerTrainOptions, str(last))
     else:
         cfg = build_config(RefinerTrainConfig, args, args.config)
     changes = {k: v for k, v in (("preset", args.preset), ("iterations", args.iterations))

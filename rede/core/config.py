@@ -8,7 +8,9 @@ the command-line values.
 
 Field types supported on the command line: ``int``, ``float``, ``str``, ``bool`` (``--flag`` /
 ``--no-flag``), ``Optional[...]`` of those, and tuples/lists of numbers (``--range 6 10``).
-Nested dataclasses are filled from nested YAML mappings only.
+Fields of nested dataclasses (``loss``, ``network``, ...) have no flag of their own; ``--set
+loss.beta=0.3`` (repeatable, the value read as YAML) overrides any field by its dotted path,
+above the YAML file, and is type-checked like it.
 """
 from __future__ import annotations
 
@@ -74,6 +76,48 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls, skip: tuple[str, 
             parser.add_argument(flag, dest=f.name, type=Path, default=None, help=help_text)
         else:  # pragma: no cover - developer error
             raise TypeError(f"unsupported config field type {tp!r} for {cls.__name__}.{f.name}")
+    if not any("--set" in a.option_strings for a in parser._actions):
+        parser.add_argument("--set", dest="config_set", action="append", default=None,
+                            metavar="KEY=VALUE",
+                            help="override any field by its dotted path, also in a nested "
+                                 "section (e.g. --set loss.beta=0.3 --set data.crop_size=128); "
+                                 "the value is read as YAML; repeatable")
+
+
+def parse_set_overrides(items: list[str] | None) -> dict:
+    """``["loss.beta=0.3", "epochs=2"]`` -> ``{"loss": {"beta": 0.3}, "epochs": 2}``: each
+    value read as YAML (``0.3`` a float, ``true`` a bool, ``[8, 16]`` a list, ``null`` None).
+    ConfigError naming the item when it has no ``=``, an empty key or an unreadable value."""
+    out: dict = {}
+    for item in items or ():
+        key, sep, text = item.partition("=")
+        parts = key.strip().split(".")
+        if not sep or not all(parts):
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE with a dotted KEY, "
+                              "e.g. loss.beta=0.3")
+        try:
+            value = yaml.safe_load(text) if text.strip() else None
+        except yaml.YAMLError:
+            raise ConfigError(f"--set {item!r}: the value is not valid YAML") from None
+        node = out
+        for part in parts[:-1]:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f"--set {item!r}: {part} was set to a value before")
+            node = child
+        node[parts[-1]] = value
+    return out
+
+
+def merge_overrides(data: dict, overrides: dict) -> dict:
+    """``overrides`` (as :func:`parse_set_overrides` gives them) on top of the mapping ``data``,
+    nested mappings merged key by key; ``data`` itself is left unchanged."""
+    out = dict(data)
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            value = merge_overrides(out[key], value)
+        out[key] = value
+    return out
 
 
 def load_yaml(path: str | Path, section: str | None = None,
@@ -221,14 +265,33 @@ def from_dict(cls: type[T], data: dict, where: str = "config") -> T:
 
 def build_config(cls: type[T], args: argparse.Namespace | None = None,
                  yaml_path: str | Path | None = None, section: str | None = None) -> T:
-    """Defaults < YAML file (``section`` of it) < command-line values that are not ``None``."""
+    """Defaults < YAML file (``section`` of it) < command-line values that are not ``None``
+    (``--field`` flags, then ``--set`` dotted overrides)."""
     data: dict = load_yaml(yaml_path, section) if yaml_path else {}
+    where = str(yaml_path) if yaml_path else cls.__name__
     if args is not None:
         names = {f.name for f in dataclasses.fields(cls)}
         for key, value in vars(args).items():
             if key in names and value is not None:
                 data[key] = value
-    return from_dict(cls, data, str(yaml_path) if yaml_path else cls.__name__)
+        sets = getattr(args, "config_set", None)
+        if sets:
+            data = merge_overrides(data, parse_set_overrides(sets))
+    return from_dict(cls, data, where)
+
+
+def override_config(cfg: T, args: argparse.Namespace, flat_cls=None, where: str = "config") -> T:
+    """``cfg`` (a stored configuration, e.g. a checkpoint's on ``--resume``) with the
+    command-line values on top: the ``--field`` flags of ``flat_cls``'s fields (default:
+    ``cfg``'s own class) that are not ``None``, then the ``--set`` dotted overrides; the result
+    is type-checked as a whole, errors naming ``where``."""
+    names = {f.name for f in dataclasses.fields(flat_cls or type(cfg))}
+    data = to_dict(cfg)
+    data.update({k: v for k, v in vars(args).items() if k in names and v is not None})
+    sets = getattr(args, "config_set", None)
+    if sets:
+        data = merge_overrides(data, parse_set_overrides(sets))
+    return from_dict(type(cfg), data, where)
 
 
 def to_dict(cfg) -> dict:
