@@ -2,10 +2,11 @@
 # pose loss's rotation term weighed 10x (alpha 0.1 instead of 0.01), everything else as the
 # oversampling fine-tune's control (finetune_oversample.yaml with --oversample-factor 1: 2 epochs
 # of 2600 steps, learning rate 1e-4 cosine to 1e-5, pose and confidence losses on):
-# docs/learning.md, "The rotation term weighed 10x".
+# docs/learning.md, "The pose loss weighed more at the fine-tune scale".
 #   rede train --data data/ycb_sim --split train --out runs/ycb_sim_rot10 \
 #       --config configs/ycb_sim/finetune_rotation.yaml --threads 1 \
 #       --init-from checkpoints/ycb_light/confstart_run/last.pt
+# The section's other arms add --set loss.beta=0.3 (and --set loss.alpha=0.01).
 epochs: 2
 batch_size: 16
 lr: 0.0001
