@@ -33,7 +33,9 @@ CONFIGS = REPO / "configs" / "ycb_sim"
 #: under --ship that a fresh clone resumes).
 RUN = ("ycb_sim_confstart", "train_confidence.yaml", "confstart_run")
 #: The fine-tunes after the recipe's run, in order: (run folder under --runs, config).
-FINETUNES: tuple[tuple[str, str], ...] = ()
+FINETUNES: tuple[tuple[str, str], ...] = (
+    ("ycb_sim_longer", "train_longer.yaml"),   # a second cosine schedule of 14 epochs
+)
 
 
 def rede(*args) -> None:
