@@ -45,10 +45,9 @@ if str(REPO) not in sys.path:      # run as a script from a checkout without `pi
 from rede.core.config import (  # noqa: E402
     ConfigError,
     add_config_arguments,
+    apply_command_line,
     from_dict,
     load_yaml,
-    merge_overrides,
-    parse_set_overrides,
     to_dict,
 )
 from sim.grasp.grasps import GraspConfig  # noqa: E402
@@ -131,9 +130,7 @@ def build_demo_config(args: argparse.Namespace) -> DemoConfig:
     data: dict = json.loads(json.dumps(TINY)) if args.tiny else {}
     if args.config is not None:
         data.update(load_yaml(args.config))
-    names = {f.name for f in dataclasses.fields(DemoConfig)}
-    data.update({k: v for k, v in vars(args).items() if k in names and v is not None})
-    data = merge_overrides(data, parse_set_overrides(getattr(args, "config_set", None)))
+    data = apply_command_line(data, args, DemoConfig)
     return from_dict(DemoConfig, data, str(args.config or "options"))
 
 

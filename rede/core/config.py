@@ -76,12 +76,11 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls, skip: tuple[str, 
             parser.add_argument(flag, dest=f.name, type=Path, default=None, help=help_text)
         else:  # pragma: no cover - developer error
             raise TypeError(f"unsupported config field type {tp!r} for {cls.__name__}.{f.name}")
-    if not any("--set" in a.option_strings for a in parser._actions):
-        parser.add_argument("--set", dest="config_set", action="append", default=None,
-                            metavar="KEY=VALUE",
-                            help="override any field by its dotted path, also in a nested "
-                                 "section (e.g. --set loss.beta=0.3 --set data.crop_size=128); "
-                                 "the value is read as YAML; repeatable")
+    parser.add_argument("--set", dest="config_set", action="append", default=None,
+                        metavar="KEY=VALUE",
+                        help="override any field by its dotted path, also in a nested "
+                             "section (e.g. --set loss.beta=0.3 --set data.crop_size=128); "
+                             "the value is read as YAML; repeatable")
 
 
 def parse_set_overrides(items: list[str] | None) -> dict:
@@ -118,6 +117,16 @@ def merge_overrides(data: dict, overrides: dict) -> dict:
             value = merge_overrides(out[key], value)
         out[key] = value
     return out
+
+
+def apply_command_line(data: dict, args: argparse.Namespace, cls) -> dict:
+    """The mapping ``data`` with the command line on top: the ``--field`` flags of dataclass
+    ``cls``'s fields that are not ``None``, then the ``--set`` dotted overrides
+    (:func:`parse_set_overrides`); ``data`` itself is left unchanged."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    out = dict(data)
+    out.update({k: v for k, v in vars(args).items() if k in names and v is not None})
+    return merge_overrides(out, parse_set_overrides(getattr(args, "config_set", None)))
 
 
 def load_yaml(path: str | Path, section: str | None = None,
@@ -268,16 +277,9 @@ def build_config(cls: type[T], args: argparse.Namespace | None = None,
     """Defaults < YAML file (``section`` of it) < command-line values that are not ``None``
     (``--field`` flags, then ``--set`` dotted overrides)."""
     data: dict = load_yaml(yaml_path, section) if yaml_path else {}
-    where = str(yaml_path) if yaml_path else cls.__name__
     if args is not None:
-        names = {f.name for f in dataclasses.fields(cls)}
-        for key, value in vars(args).items():
-            if key in names and value is not None:
-                data[key] = value
-        sets = getattr(args, "config_set", None)
-        if sets:
-            data = merge_overrides(data, parse_set_overrides(sets))
-    return from_dict(cls, data, where)
+        data = apply_command_line(data, args, cls)
+    return from_dict(cls, data, str(yaml_path) if yaml_path else cls.__name__)
 
 
 def override_config(cfg: T, args: argparse.Namespace, flat_cls=None, where: str = "config") -> T:
@@ -285,12 +287,7 @@ def override_config(cfg: T, args: argparse.Namespace, flat_cls=None, where: str 
     command-line values on top: the ``--field`` flags of ``flat_cls``'s fields (default:
     ``cfg``'s own class) that are not ``None``, then the ``--set`` dotted overrides; the result
     is type-checked as a whole, errors naming ``where``."""
-    names = {f.name for f in dataclasses.fields(flat_cls or type(cfg))}
-    data = to_dict(cfg)
-    data.update({k: v for k, v in vars(args).items() if k in names and v is not None})
-    sets = getattr(args, "config_set", None)
-    if sets:
-        data = merge_overrides(data, parse_set_overrides(sets))
+    data = apply_command_line(to_dict(cfg), args, flat_cls or type(cfg))
     return from_dict(type(cfg), data, where)
 
 
