@@ -34,7 +34,8 @@ CONFIGS = REPO / "configs" / "ycb_sim"
 RUN = ("ycb_sim_confstart", "train_confidence.yaml", "confstart_run")
 #: The fine-tunes after the recipe's run, in order: (run folder under --runs, config).
 FINETUNES: tuple[tuple[str, str], ...] = (
-    ("ycb_sim_longer", "train_longer.yaml"),   # a second cosine schedule of 14 epochs
+    ("ycb_sim_longer", "train_longer.yaml"),     # a second cosine schedule of 14 epochs
+    ("ycb_sim_longer_2", "train_longer.yaml"),   # and a third, from the second's last epoch
 )
 
 
