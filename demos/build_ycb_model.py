@@ -36,6 +36,7 @@ RUN = ("ycb_sim_confstart", "train_confidence.yaml", "confstart_run")
 FINETUNES: tuple[tuple[str, str], ...] = (
     ("ycb_sim_longer", "train_longer.yaml"),     # a second cosine schedule of 14 epochs
     ("ycb_sim_longer_2", "train_longer.yaml"),   # and a third, from the second's last epoch
+    ("ycb_sim_longer_3", "train_longer.yaml"),   # and a fourth, from the third's
 )
 
 
