@@ -3,8 +3,9 @@
     python demos/build_ycb_model.py --objects ../shared/ycb [--data data/ycb_sim] [--runs runs]
 
 Stages (each resumes where an interrupted run stopped; all settings in configs/ycb_sim/):
-1. ``rede datagen`` the training split (seed 1000) and a held-out test split of heavy clutter
-   (6-10 objects per scene, seed 3000);
+1. ``rede datagen`` the training split (seed 1000), a held-out test split of heavy clutter
+   (6-10 objects per scene, seed 3000) and the further training splits that the fine-tunes
+   use (:data:`FINETUNES`; ``train2``, seed 4000);
 2. ``rede train`` the light estimator (:data:`RUN`: configs/ycb_sim/train_confidence.yaml,
    one torch thread), resuming the run committed in ``checkpoints/ycb_light/confstart_run/``
    when there is one, then the fine-tunes of :data:`FINETUNES` (each ``--init-from`` the
@@ -32,8 +33,9 @@ CONFIGS = REPO / "configs" / "ycb_sim"
 #: The recipe's training run: (run folder under --runs, config, the run folder committed
 #: under --ship that a fresh clone resumes).
 RUN = ("ycb_sim_confstart", "train_confidence.yaml", "confstart_run")
-#: The fine-tunes after the recipe's run, in order: (run folder under --runs, config).
-FINETUNES: tuple[tuple[str, str], ...] = (
+#: The fine-tunes after the recipe's run, in order: (run folder under --runs, config[, further
+#: splits of --data trained on beside ``train``, each made by configs/ycb_sim/datagen_SPLIT.yaml]).
+FINETUNES: tuple[tuple, ...] = (
     ("ycb_sim_longer", "train_longer.yaml"),     # a second cosine schedule of 14 epochs
     ("ycb_sim_longer_2", "train_longer.yaml"),   # and a third, from the second's last epoch
     ("ycb_sim_longer_3", "train_longer.yaml"),   # and a fourth, from the third's
@@ -90,7 +92,8 @@ def main(argv=None) -> int:
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-    for split in ("train", "test"):
+    extra = [s for ft in FINETUNES for s in (ft[2] if len(ft) > 2 else ())]
+    for split in ("train", "test", *dict.fromkeys(extra)):
         rede("datagen", "--config", CONFIGS / f"datagen_{split}.yaml", "--objects", a.objects,
              "--out", a.data, "--resume")
     name, config, committed = RUN
@@ -101,9 +104,10 @@ def main(argv=None) -> int:
     rede("train", *train_args, *(["--resume"] if (est_run / "last.pt").is_file() else []))
     # the fine-tunes, each from the weights before (docs/learning.md)
     prev = est_run
-    for name, config in FINETUNES:
+    for name, config, *more in FINETUNES:
         ft_run = a.runs / name
-        ft_args = ["--data", a.data, "--split", "train", "--out", ft_run, "--config",
+        also = [x for s in (more[0] if more else ()) for x in ("--data", f"{a.data}:{s}")]
+        ft_args = ["--data", a.data, *also, "--split", "train", "--out", ft_run, "--config",
                    CONFIGS / config, "--threads", "1"]
         rede("train", *ft_args, *(["--resume"] if (ft_run / "last.pt").is_file()
                                   else ["--init-from", prev / "last.pt"]))

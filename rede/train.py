@@ -139,7 +139,8 @@ class TrainOptions:
         "help": "validation split of the same data set (default: hold out scenes)"})
     val_fraction: float = field(default=0.1, metadata={
         "help": "fraction of the training split's scenes held out for validation "
-                "when no --val-split is given (0: no validation)"})
+                "when no --val-split is given (0: no validation); with several data sets, "
+                "of the first one's scenes"})
     val_max_samples: int = field(default=200, metadata={
         "help": "validate on at most this many (evenly spread) samples"})
     oversample_objects: Optional[list[int]] = field(default=None, metadata={
@@ -317,11 +318,17 @@ def build_datasets(cfg: TrainConfig, data_root, split: str):
                                     d.min_valid_points, d.obj_ids)
         desc = f"validation split {cfg.val_split!r}"
     elif cfg.val_fraction > 0:
-        scenes = sorted(set(int(s) for s in source.refs[:, 0]))
-        train_ids, val_ids = split_scenes(scenes, cfg.val_fraction, cfg.seed)
+        # held out of the first data set only (its scene ids are unchanged in a ConcatSource,
+        # see rede.multi_data): adding data sets leaves the validation scenes as they were,
+        # so runs with and without the extra data are validated on the same samples
+        from rede.multi_data import SCENE_STRIDE
+        all_scenes = sorted(set(int(s) for s in source.refs[:, 0]))
+        first_scenes = [s for s in all_scenes if s < SCENE_STRIDE]
+        _, val_ids = split_scenes(first_scenes, cfg.val_fraction, cfg.seed)
+        train_ids = [s for s in all_scenes if s not in set(val_ids)]
         source, val_source = SceneSubset(source, train_ids), SceneSubset(source, val_ids)
-        desc = f"validation scenes {val_ids} of {first_split!r}" if len(parts) == 1 else \
-            f"{len(val_ids)} validation scenes of the {len(parts)} data sets"
+        desc = f"validation scenes {val_ids} of {first_split!r}" + (
+            "" if len(parts) == 1 else f" (the first of {len(parts)} data sets)")
     if cfg.max_train_scenes is not None:
         scenes = sorted(set(int(s) for s in source.refs[:, 0]))
         source = SceneSubset(source, scenes[:cfg.max_train_scenes])

@@ -376,6 +376,10 @@ def test_one_run_trains_on_our_data_and_a_blenderproc_split(root, tmp_path, cach
     parts = set(train_ds.source.refs[:, 0] // SCENE_STRIDE) | set(
         val_ds.source.refs[:, 0] // SCENE_STRIDE)
     assert parts == {0, 1}
+    # validation is held out of the first data set only, the same scenes as without the second
+    one_val = build_datasets(cfg, root, "train")[2]
+    assert sorted(set(val_ds.source.refs[:, 0])) == sorted(set(one_val.source.refs[:, 0]))
+    assert len(val_ds) == len(one_val) and "first of 2 data sets" in desc
     rc = main(["train", "--data", str(root), "--data", f"{bp}:train_pbr", "--out",
                str(tmp_path / "run"), "--epochs", "1", "--batch-size", "4", "--val-fraction",
                "0", "--max-steps-per-epoch", "3", "--quiet"])
