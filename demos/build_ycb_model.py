@@ -39,6 +39,8 @@ FINETUNES: tuple[tuple, ...] = (
     ("ycb_sim_longer", "train_longer.yaml"),     # a second cosine schedule of 14 epochs
     ("ycb_sim_longer_2", "train_longer.yaml"),   # and a third, from the second's last epoch
     ("ycb_sim_longer_3", "train_longer.yaml"),   # and a fourth, from the third's
+    ("ycb_sim_longer_4", "train_longer.yaml"),   # and a fifth (not shipped alone)
+    ("ycb_sim_train2", "train_longer.yaml", ("train2",)),  # a sixth, on train + train2
 )
 
 
