@@ -33,13 +33,13 @@ CONFIGS = REPO / "configs" / "ycb_sim"
 #: The recipe's training run: (run folder under --runs, config, the run folder committed
 #: under --ship that a fresh clone resumes).
 RUN = ("ycb_sim_confstart", "train_confidence.yaml", "confstart_run")
-#: The fine-tunes after the recipe's run, in order: (run folder under --runs, config[, further
-#: splits of --data trained on beside ``train``, each made by configs/ycb_sim/datagen_SPLIT.yaml]).
-FINETUNES: tuple[tuple, ...] = (
-    ("ycb_sim_longer", "train_longer.yaml"),     # a second cosine schedule of 14 epochs
-    ("ycb_sim_longer_2", "train_longer.yaml"),   # and a third, from the second's last epoch
-    ("ycb_sim_longer_3", "train_longer.yaml"),   # and a fourth, from the third's
-    ("ycb_sim_longer_4", "train_longer.yaml"),   # and a fifth (not shipped alone)
+#: The fine-tunes after the recipe's run, in order: (run folder under --runs, config, further
+#: splits of --data trained on beside ``train``, each made by configs/ycb_sim/datagen_SPLIT.yaml).
+FINETUNES: tuple[tuple[str, str, tuple[str, ...]], ...] = (
+    ("ycb_sim_longer", "train_longer.yaml", ()),     # a second cosine schedule of 14 epochs
+    ("ycb_sim_longer_2", "train_longer.yaml", ()),   # and a third, from the second's last epoch
+    ("ycb_sim_longer_3", "train_longer.yaml", ()),   # and a fourth, from the third's
+    ("ycb_sim_longer_4", "train_longer.yaml", ()),   # and a fifth (not shipped alone)
     ("ycb_sim_train2", "train_longer.yaml", ("train2",)),  # a sixth, on train + train2
 )
 
@@ -94,8 +94,8 @@ def main(argv=None) -> int:
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-    extra = [s for ft in FINETUNES for s in (ft[2] if len(ft) > 2 else ())]
-    for split in ("train", "test", *dict.fromkeys(extra)):
+    extra = dict.fromkeys(s for _, _, splits in FINETUNES for s in splits)
+    for split in ("train", "test", *extra):
         rede("datagen", "--config", CONFIGS / f"datagen_{split}.yaml", "--objects", a.objects,
              "--out", a.data, "--resume")
     name, config, committed = RUN
@@ -106,9 +106,9 @@ def main(argv=None) -> int:
     rede("train", *train_args, *(["--resume"] if (est_run / "last.pt").is_file() else []))
     # the fine-tunes, each from the weights before (docs/learning.md)
     prev = est_run
-    for name, config, *more in FINETUNES:
+    for name, config, splits in FINETUNES:
         ft_run = a.runs / name
-        also = [x for s in (more[0] if more else ()) for x in ("--data", f"{a.data}:{s}")]
+        also = [x for s in splits for x in ("--data", f"{a.data}:{s}")]
         ft_args = ["--data", a.data, *also, "--split", "train", "--out", ft_run, "--config",
                    CONFIGS / config, "--threads", "1"]
         rede("train", *ft_args, *(["--resume"] if (ft_run / "last.pt").is_file()

@@ -283,7 +283,8 @@ def split_scenes(scene_ids, fraction: float, seed: int) -> tuple[list[int], list
     n_val = min(len(ids) - 1, max(1, int(round(fraction * len(ids)))))
     perm = np.random.default_rng(np.random.SeedSequence([seed, 12345])).permutation(len(ids))
     val = sorted(ids[i] for i in perm[:n_val])
-    return [s for s in ids if s not in set(val)], val
+    held = set(val)
+    return [s for s in ids if s not in held], val
 
 
 def _parts(cfg: TrainConfig, data_root, split: str) -> list[tuple[Path, str]]:
@@ -324,8 +325,8 @@ def build_datasets(cfg: TrainConfig, data_root, split: str):
         from rede.multi_data import SCENE_STRIDE
         all_scenes = sorted(set(int(s) for s in source.refs[:, 0]))
         first_scenes = [s for s in all_scenes if s < SCENE_STRIDE]
-        _, val_ids = split_scenes(first_scenes, cfg.val_fraction, cfg.seed)
-        train_ids = [s for s in all_scenes if s not in set(val_ids)]
+        train_ids, val_ids = split_scenes(first_scenes, cfg.val_fraction, cfg.seed)
+        train_ids += [s for s in all_scenes if s >= SCENE_STRIDE]
         source, val_source = SceneSubset(source, train_ids), SceneSubset(source, val_ids)
         desc = f"validation scenes {val_ids} of {first_split!r}" + (
             "" if len(parts) == 1 else f" (the first of {len(parts)} data sets)")

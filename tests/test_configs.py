@@ -49,11 +49,11 @@ def test_the_rebuild_runs_the_recipe_with_the_confidence_and_pose_losses():
     from datagen.generate import DatagenConfig
     seeds = {build_config(DatagenConfig, None, CONFIGS / "ycb_sim" / f"datagen_{s}.yaml").seed
              for s in ("train", "test")}
-    for _, ft_name, *more in script.FINETUNES:
+    for _, ft_name, splits in script.FINETUNES:
         ft = build_config(TrainConfig, None, CONFIGS / "ycb_sim" / ft_name)
         assert ft.network == recipe.network and ft.data.crop_size == recipe.data.crop_size
         assert ft.init_from is None            # --init-from the stage before, on the command line
-        for split in (more[0] if more else ()):  # a further training split: its own scenes
+        for split in splits:                   # a further training split: its own scenes
             gen = build_config(DatagenConfig, None, CONFIGS / "ycb_sim" / f"datagen_{split}.yaml")
             assert gen.split == split and gen.seed not in seeds
             seeds.add(gen.seed)
