@@ -46,14 +46,24 @@ def test_the_rebuild_runs_the_recipe_with_the_confidence_and_pose_losses():
     assert 0 < recipe.pose_loss_start_epoch < recipe.epochs and recipe.init_from is None
     committed_cfg = CONFIGS.parent / "checkpoints" / "ycb_light" / committed / "config.yaml"
     assert committed_cfg.is_file(), "the committed run folder the rebuild resumes"
-    from datagen.generate import DatagenConfig
-    seeds = {build_config(DatagenConfig, None, CONFIGS / "ycb_sim" / f"datagen_{s}.yaml").seed
-             for s in ("train", "test")}
     for _, ft_name, splits in script.FINETUNES:
         ft = build_config(TrainConfig, None, CONFIGS / "ycb_sim" / ft_name)
         assert ft.network == recipe.network and ft.data.crop_size == recipe.data.crop_size
         assert ft.init_from is None            # --init-from the stage before, on the command line
-        for split in splits:                   # a further training split: its own scenes
-            gen = build_config(DatagenConfig, None, CONFIGS / "ycb_sim" / f"datagen_{split}.yaml")
-            assert gen.split == split and gen.seed not in seeds
-            seeds.add(gen.seed)
+        for split in splits:                   # a further training split, generated first
+            assert (CONFIGS / "ycb_sim" / f"datagen_{split}.yaml").is_file(), split
+            assert split not in ("train", "test")
+
+
+def test_the_ycb_splits_are_generated_from_distinct_seeds():
+    """Each configs/ycb_sim/datagen_SPLIT.yaml writes the split its name says, from a seed
+    no other split uses: a further training split holds scenes of its own, and none of them
+    is a test scene."""
+    from datagen.generate import DatagenConfig
+    paths = sorted((CONFIGS / "ycb_sim").glob("datagen_*.yaml"))
+    assert len(paths) >= 3
+    configs = {p.stem.removeprefix("datagen_"): build_config(DatagenConfig, None, p)
+               for p in paths}
+    assert all(cfg.split == split for split, cfg in configs.items())
+    seeds = [cfg.seed for cfg in configs.values()]
+    assert len(set(seeds)) == len(seeds), dict(zip(configs, seeds))
