@@ -23,7 +23,7 @@ pose_weight_gradient: false
 crop_cache: true
 crop_cache_dir: null
 datasets: null
-init_from: runs/ycb_sim_train3/last.pt
+init_from: null
 device: auto
 max_steps_per_epoch: 2600
 log_every: 50

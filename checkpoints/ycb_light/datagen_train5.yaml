@@ -1,0 +1,12 @@
+# A fifth training split beside `train` .. `train4` for the ninth schedule
+# (docs/learning.md, "Four times the training scenes").
+#   rede datagen --config configs/ycb_sim/datagen_train5.yaml --objects YCB --out data/ycb_sim --resume
+# trained on with: rede train --data data/ycb_sim --data data/ycb_sim:train2 --data data/ycb_sim:train3
+#                             --data data/ycb_sim:train4 --data data/ycb_sim:train5
+split: train5
+scenes: 1100
+views: 8
+seed: 7000            # train 1000, train2 4000, train3 5000, train4 6000, test 3000, an earlier test 2000: disjoint
+workers: 2
+scene:
+  objects_per_scene: [4, 10]
