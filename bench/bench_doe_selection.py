@@ -3,11 +3,14 @@
 The network runs once over the samples; then the pose is solved from its keypoints by each of:
 
 - one SVD over all K keypoints (the confidence-weighted keypoints, as DOE uses them);
-- the paper's bank of minimal solvers, C(K, 3) Kabsch fits, weighted by their residuals
-  (:func:`rede.doe.estimate_pose`, the inference settings of :class:`rede.api.EstimatorSettings`);
+- the paper's bank of minimal solvers, C(K, 3) Kabsch fits, weighted by their residuals on
+  random subsets of 128 scene / 256 model points (:func:`rede.doe.estimate_pose`; the
+  inference default until 2026-12-24, and the row the shipping rule compares);
+- the default path of :class:`rede.api.EstimatorSettings` (its ``bank_sizes``,
+  ``n_residual_points``, ``n_model_points``);
 - larger banks: the minimal fits plus every fit on ``K - j`` keypoints for each given ``j``
   and the fit on all K (``--drop 1 2`` adds the leave-one-out and leave-two-out fits), scored
-  and weighted the same way;
+  and weighted the same way, on the default path's points;
 - other scorings of the minimal bank (``--scoring``), each on all scene and model points:
   ``mean`` (the paper's, without subsets), ``trunc:T`` (distances capped at T metres),
   ``median``, ``inlier:T`` (the fraction of scene points farther than T), and ``colour:L``
@@ -29,27 +32,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import itertools
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-
-def bank(model_kps: torch.Tensor, kps: torch.Tensor, sizes) -> tuple[torch.Tensor, torch.Tensor]:
-    """Kabsch fits on every keypoint subset of each size in ``sizes``: model_kps, kps (B, K, 3)
-    -> R (B, C, 3, 3), t (B, C, 3), C = sum of C(K, s)."""
-    from rede.doe import kabsch
-
-    K = kps.shape[1]
-    Rs, ts = [], []
-    for s in sizes:
-        idx = torch.tensor(list(itertools.combinations(range(K), s)), device=kps.device)
-        R, t = kabsch(model_kps[:, idx], kps[:, idx])
-        Rs.append(R)
-        ts.append(t)
-    return torch.cat(Rs, 1), torch.cat(ts, 1)
+#: The scene / model point subsets of the minimal-bank row (the inference default until
+#: 2026-12-24, and training's): the row that the checkpoint shipping rule compares.
+MINIMAL_ROW_POINTS = (128, 256)
 
 
 def network_outputs(pe, dataset, indices, batch_size: int) -> list[dict]:
@@ -176,12 +167,12 @@ def solvers(pe, drops, seed: int, scorings=()):
     """{name: solve(batch) -> (R, t)} of the compared pose solvers."""
     from rede import metrics
     from rede.doe import (
+        MINIMAL_BANK,
         aggregate_keypoints,
-        aggregate_poses,
-        candidate_residuals,
         estimate_pose,
         kabsch,
-        random_subset,
+        n_candidates,
+        solver_bank,
     )
 
     s = pe.settings
@@ -194,26 +185,18 @@ def solvers(pe, drops, seed: int, scorings=()):
     def svd(b):
         return kabsch(b["model_kps"], kps_of(b))
 
-    def minimal(b):
-        est = estimate_pose(b["points"], b["offsets"], b["conf"], b["model_kps"],
-                            b["model_points"], temperature=s.temperature,
-                            doe_keypoints=s.doe_keypoints,
-                            n_residual_points=s.n_residual_points,
-                            n_model_points=s.n_model_points, generator=g)
-        return est.R, est.t
-
-    def larger(sizes):
+    def doe(sizes, n_scene, n_model):
         def solve(b):
-            Rc, tc = bank(b["model_kps"], kps_of(b), sizes)
-            scene = random_subset(b["points"], s.n_residual_points, g)
-            model = random_subset(b["model_points"], s.n_model_points, g)
-            return aggregate_poses(Rc, tc, candidate_residuals(Rc, tc, model, scene),
-                                   s.temperature)
+            est = estimate_pose(b["points"], b["offsets"], b["conf"], b["model_kps"],
+                                b["model_points"], temperature=s.temperature,
+                                doe_keypoints=s.doe_keypoints, bank_sizes=sizes,
+                                n_residual_points=n_scene, n_model_points=n_model, generator=g)
+            return est.R, est.t
         return solve
 
     def oracle(b):
         K = b["model_kps"].shape[1]
-        Rc, tc = bank(b["model_kps"], kps_of(b), (3, K))
+        Rc, tc = solver_bank(b["model_kps"], kps_of(b), (3, K))
         pts = b["model_points"].double()
         err = torch.stack([metrics.add_or_adds(Rc[:, c].double(), tc[:, c].double(), b["R"],
                                                b["t"], pts, b["symmetric"])
@@ -223,11 +206,16 @@ def solvers(pe, drops, seed: int, scorings=()):
         return Rc[ar, best], tc[ar, best]
 
     K = pe.keypoints(torch.as_tensor(pe.obj_ids[:1])).shape[1]
-    out = {"one SVD over all keypoints": svd, f"DOE, minimal bank (C({K},3))": minimal}
+    pts = lambda n: "all" if n is None else n                     # noqa: E731
+    out = {"one SVD over all keypoints": svd,
+           f"DOE, minimal bank (C({K},3))": doe(MINIMAL_BANK, *MINIMAL_ROW_POINTS),
+           f"DOE, default: sizes {s.bank(K)}, {pts(s.n_residual_points)}/"
+           f"{pts(s.n_model_points)} pts": doe(s.bank(K), s.n_residual_points,
+                                                s.n_model_points)}
     for d in drops:
         sizes = (3, *sorted({K - j for j in range(1, d + 1)}), K)
-        n = sum(len(list(itertools.combinations(range(K), k))) for k in sizes)
-        out[f"DOE, sizes {sizes} ({n} fits)"] = larger(sizes)
+        out[f"DOE, sizes {sizes} ({n_candidates(K, sizes)} fits)"] = doe(
+            sizes, s.n_residual_points, s.n_model_points)
     for spec in scorings:
         out[f"DOE, minimal bank, scored by {spec}, all points"] = scoring(pe, spec)
     out["oracle pick among the minimal fits + all-K fit"] = oracle

@@ -69,6 +69,8 @@ def _estimator(args):
     from rede.network import NetworkConfig, REDENet
 
     overrides = {"method": args.method}
+    if args.bank_sizes is not None:
+        overrides["bank_sizes"] = tuple(args.bank_sizes)
     if args.n_residual_points is not None:
         overrides["n_residual_points"] = None if args.n_residual_points <= 0 \
             else args.n_residual_points
@@ -114,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--crop-size", type=int, default=128, help="crop side, pixels")
     p.add_argument("--model-points", type=int, default=500, help="model points per object (M)")
     p.add_argument("--method", choices=("doe", "svd", "ransac"), default="doe")
+    p.add_argument("--bank-sizes", type=int, nargs="+", default=None, metavar="SIZE",
+                   help="DOE solver bank subset sizes (default: rede.api.EstimatorSettings)")
     p.add_argument("--n-residual-points", type=int, default=None,
                    help="scene points scoring the DOE candidates (0: all; default: the "
                         "estimator's setting)")
@@ -147,11 +151,12 @@ def main(argv: list[str] | None = None) -> int:
                                                    np.random.default_rng(0)), device,
                            args.repeats)
     M = est.model_points(torch.tensor(est.obj_ids[:1])).shape[1]
+    K_kps = est.keypoints(torch.tensor(est.obj_ids[:1])).shape[1]
     print(f"device {device}, {torch.get_num_threads()} threads, preset "
           f"{est.model.cfg.preset}, N={cfg.num_points} points, {cfg.crop_size} px crops, "
-          f"M={M} model points, method {s.method}, residual subsets {s.n_residual_points} "
-          f"scene / {s.n_model_points} model points, refiner {est.refiner.cfg.preset} x "
-          f"{n_refine}, ICP <= {s.icp_iterations} it.; median of {args.repeats}")
+          f"M={M} model points, method {s.method}, bank sizes {s.bank(K_kps)}, residual "
+          f"subsets {s.n_residual_points} scene / {s.n_model_points} model points, refiner "
+          f"{est.refiner.cfg.preset} x {n_refine}, ICP <= {s.icp_iterations} it.; median of {args.repeats}")
     print(f"crop_and_sample (640x480 frame, 120 px object): {crop_ms:.2f} ms per object")
     head = (f"{'B':>3} | {'network':>8} {'doe':>8} {'refiner':>8} {'icp':>8} {'it.':>4} "
             f"{'score':>7} {'full':>8} | {'net %':>5} {'doe %':>5} {'ref %':>5} {'icp %':>5} | "
@@ -176,7 +181,8 @@ def main(argv: list[str] | None = None) -> int:
                 return estimate_pose(batch["points"], out["offsets"], out["conf"], kps, mp,
                                      temperature=s.temperature, doe_keypoints=s.doe_keypoints,
                                      method=s.method, n_residual_points=s.n_residual_points,
-                                     n_model_points=s.n_model_points, generator=g)
+                                     n_model_points=s.n_model_points,
+                                     bank_sizes=s.bank(kps.shape[-2]), generator=g)
 
             doe_ms, pose = timed(doe, device, args.repeats)
             ref_ms, (R, t) = timed(lambda: refine(est.refiner, batch["points"],

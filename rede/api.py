@@ -61,8 +61,11 @@ from rede.doe import (
     INFERENCE_TEMPERATURE,
     METHODS,
     PoseEstimate,
+    PoseEstimationError,
     candidate_residuals,
+    check_bank_sizes,
     estimate_pose,
+    inference_bank,
 )
 from rede.keypoints import ObjectTable
 from rede.network import NetworkConfig, REDENet
@@ -87,9 +90,14 @@ class EstimatorSettings:
                 "2 mm: rede.doe.INFERENCE_TEMPERATURE)"})
     doe_keypoints: bool = field(default=True, metadata={
         "help": "confidence-weighted keypoints (off: plain mean of the votes)"})
-    n_residual_points: Optional[int] = field(default=128, metadata={
-        "help": "scene points scoring the DOE candidates (None: all)"})
-    n_model_points: Optional[int] = field(default=256, metadata={
+    bank_sizes: Optional[tuple[int, ...]] = field(default=None, metadata={
+        "help": "keypoint subset sizes of the DOE solver bank (the paper's: 3, the minimal "
+                "solvers; None: rede.doe.inference_bank(K), which adds every fit on K-2, "
+                "K-1 and all K keypoints, the one-SVD pose among them)"})
+    n_residual_points: Optional[int] = field(default=None, metadata={
+        "help": "scene points scoring the DOE candidates (None: all, as the published "
+                "code; a random subset is faster but its draw moves the pick)"})
+    n_model_points: Optional[int] = field(default=None, metadata={
         "help": "model points scoring the DOE candidates (None: all)"})
     ransac_iterations: int = field(default=128, metadata={"help": "RANSAC hypotheses"})
     ransac_threshold: float = field(default=0.02, metadata={
@@ -121,6 +129,11 @@ class EstimatorSettings:
             raise ConfigError(f"estimator method must be one of {METHODS}, got {self.method!r}")
         if not self.temperature > 0:
             raise ConfigError(f"estimator temperature must be > 0 metres, got {self.temperature}")
+        if self.bank_sizes is not None:
+            try:
+                self.bank_sizes = check_bank_sizes(self.bank_sizes)
+            except PoseEstimationError as e:
+                raise ConfigError(str(e)) from None
         if self.refine_iterations is not None and self.refine_iterations < 0:
             raise ConfigError(f"refine_iterations must be >= 0, got {self.refine_iterations}")
         if self.icp_iterations < 0:
@@ -130,6 +143,11 @@ class EstimatorSettings:
                               f"{self.icp_min_distance} and {self.icp_max_distance}")
         if not 0 < self.icp_trim <= 1:
             raise ConfigError(f"icp_trim must be in (0, 1], got {self.icp_trim}")
+
+    def bank(self, K: int) -> tuple[int, ...]:
+        """The DOE bank's subset sizes for K keypoints: ``bank_sizes``, else
+        :func:`rede.doe.inference_bank`."""
+        return self.bank_sizes if self.bank_sizes is not None else inference_bank(K)
 
 
 # --------------------------------------------------------------------------- the one code path
@@ -153,7 +171,7 @@ def predict_pose(model: REDENet, rgb: Tensor, points: Tensor, choose: Tensor, ob
                         method=s.method, n_residual_points=s.n_residual_points,
                         n_model_points=s.n_model_points, ransac_iterations=s.ransac_iterations,
                         ransac_threshold=s.ransac_threshold, residual_grad=s.residual_grad,
-                        generator=generator)
+                        bank_sizes=s.bank(model_kps.shape[-2]), generator=generator)
     return out, est
 
 

@@ -6,7 +6,8 @@ those predictions into a pose, differentiably, in four batched steps:
 
 1. :func:`aggregate_keypoints` - keypoints = confidence-weighted mean of the votes;
 2. :func:`solver_bank` - a bank of minimal solvers: one Kabsch fit per 3-keypoint subset,
-   ``C = C(K, 3)`` candidates (84 for K = 9);
+   ``C = C(K, 3)`` candidates (84 for K = 9); optionally also the fits on larger subsets
+   (``sizes``: e.g. all K-1 and K keypoints, so the one-SVD pose is a candidate too);
 3. :func:`candidate_residuals` - each candidate's score: mean distance from the scene points
    to the nearest model point under that candidate pose;
 4. :func:`aggregate_poses` - weights ``softmax(-residual / temperature)``; translation =
@@ -48,6 +49,20 @@ DEFAULT_TEMPERATURE = 0.002
 #: docs/measurements.md.
 INFERENCE_TEMPERATURE = 0.0001
 METHODS = ("doe", "svd", "ransac")
+#: The paper's bank: the minimal (3-keypoint) solvers only.
+MINIMAL_BANK = (3,)
+#: How many keypoints fewer than K the larger fits of the inference bank leave out
+#: (:func:`inference_bank`).
+INFERENCE_BANK_DROPS = (2, 1, 0)
+
+
+def inference_bank(K: int) -> tuple[int, ...]:
+    """The bank inference uses by default (:class:`rede.api.EstimatorSettings`): the minimal
+    fits and every fit on K-2, K-1 and all K keypoints - for K = 9 the sizes (3, 7, 8, 9),
+    84 + 36 + 9 + 1 = 130 fits.  The larger fits average more keypoints' noise where none is
+    an outlier, and with the one-SVD pose among the candidates the residual can only pick a
+    pose that explains the points better.  Why: docs/learning.md, "A larger solver bank"."""
+    return tuple(sorted({3, *(K - j for j in INFERENCE_BANK_DROPS if K - j > 3)}))
 
 #: Damping of the rotation's gradient where the fit is ill-conditioned (roma's
 #: ``gradient_eps``), relative to the largest singular value of the correlation matrix.
@@ -135,22 +150,48 @@ def aggregate_keypoints(points: Tensor, offsets: Tensor, conf: Tensor | None = N
 
 
 @functools.lru_cache(maxsize=None)
-def subset_index(K: int, device: torch.device | str = "cpu") -> Tensor:
-    """(C(K, 3), 3) int64 keypoint indices of all 3-subsets, in itertools.combinations order."""
+def subset_index(K: int, device: torch.device | str = "cpu", size: int = 3) -> Tensor:
+    """(C(K, size), size) int64 keypoint indices of all subsets of ``size`` keypoints, in
+    itertools.combinations order."""
     if K < 3:
         raise PoseEstimationError(f"the solver bank needs at least 3 keypoints, got K={K}")
-    return torch.tensor(list(itertools.combinations(range(K), 3)), dtype=torch.long,
+    if not 3 <= size <= K:
+        raise PoseEstimationError(f"solver bank subset size must be in 3..K={K}, got {size}")
+    return torch.tensor(list(itertools.combinations(range(K), size)), dtype=torch.long,
                         device=device)
 
 
-def solver_bank(model_kps: Tensor, pred_kps: Tensor) -> tuple[Tensor, Tensor]:
-    """One Kabsch pose per 3-keypoint subset.
+def check_bank_sizes(sizes, K: int | None = None) -> tuple[int, ...]:
+    """``sizes`` as a tuple of distinct subset sizes, each >= 3 (and <= K when K is given);
+    raises :class:`PoseEstimationError` naming the value otherwise."""
+    try:
+        out = tuple(int(s) for s in sizes)
+    except (TypeError, ValueError):
+        raise PoseEstimationError(f"bank sizes must be integers, got {sizes!r}") from None
+    if not out or len(set(out)) != len(out) or min(out) < 3 or (K is not None and max(out) > K):
+        raise PoseEstimationError(f"bank sizes must be distinct subset sizes in 3..K"
+                                  f"{'' if K is None else f'={K}'}, got {sizes!r}")
+    return out
+
+
+def solver_bank(model_kps: Tensor, pred_kps: Tensor,
+                sizes: tuple[int, ...] = MINIMAL_BANK) -> tuple[Tensor, Tensor]:
+    """One Kabsch pose per keypoint subset of each size in ``sizes`` (the paper's bank: 3).
 
     model_kps (B, K, 3) in the model frame, pred_kps (B, K, 3) in the scene
-    -> R (B, C, 3, 3), t (B, C, 3), C = C(K, 3) in ``itertools.combinations(range(K), 3)`` order.
+    -> R (B, C, 3, 3), t (B, C, 3), C = sum over sizes of C(K, size), size by size in the
+    order given, each in ``itertools.combinations(range(K), size)`` order.
     """
-    idx = subset_index(model_kps.shape[-2], model_kps.device)
-    return kabsch(model_kps[:, idx], pred_kps[:, idx])
+    K = model_kps.shape[-2]
+    Rs, ts = [], []
+    for size in check_bank_sizes(sizes, K):
+        idx = subset_index(K, model_kps.device, size)
+        R, t = kabsch(model_kps[:, idx], pred_kps[:, idx])
+        Rs.append(R)
+        ts.append(t)
+    if len(Rs) == 1:
+        return Rs[0], ts[0]
+    return torch.cat(Rs, 1), torch.cat(ts, 1)
 
 
 def candidate_residuals(R: Tensor, t: Tensor, model_points: Tensor, scene_points: Tensor,
@@ -318,6 +359,7 @@ def estimate_pose(points: Tensor, offsets: Tensor, conf: Tensor, model_kps: Tens
                   n_residual_points: int | None = None, n_model_points: int | None = None,
                   ransac_iterations: int = 128, ransac_threshold: float = 0.02,
                   residual_backend: str = "auto", residual_grad: bool = True,
+                  bank_sizes: tuple[int, ...] = MINIMAL_BANK,
                   generator: torch.Generator | None = None) -> PoseEstimate:
     """REDE pose from per-point keypoint votes.
 
@@ -329,6 +371,8 @@ def estimate_pose(points: Tensor, offsets: Tensor, conf: Tensor, model_kps: Tens
       metres, :func:`pose_weights`); ``"svd"`` one Kabsch over all K keypoints;
       ``"ransac"`` :func:`ransac_pose` (``ransac_iterations``, ``ransac_threshold`` metres).
       ``doe_pose=False`` turns ``"doe"`` into ``"svd"`` (the "DOE for pose off" ablation).
+    - ``bank_sizes``: the keypoint subset sizes of the bank (:func:`solver_bank`); the
+      paper's minimal bank is ``(3,)``.
     - ``n_residual_points`` / ``n_model_points``: score the candidates on a random subset of
       that many scene / model points (drawn with ``generator``; None = all) - the residual
       step costs B * C(K,3) * N nearest-neighbour queries among M points, so this is the
@@ -356,7 +400,7 @@ def estimate_pose(points: Tensor, offsets: Tensor, conf: Tensor, model_kps: Tens
         R, t, inliers = ransac_pose(model_kps, kps, iterations=ransac_iterations,
                                     threshold=ransac_threshold, generator=generator)
         return PoseEstimate(R, t, kps, inliers=inliers)
-    Rc, tc = solver_bank(model_kps, kps)
+    Rc, tc = solver_bank(model_kps, kps, bank_sizes)
     scene = random_subset(points, n_residual_points, generator)
     model = random_subset(model_points.to(kps.dtype), n_model_points, generator)
     if residual_grad:
@@ -370,6 +414,6 @@ def estimate_pose(points: Tensor, offsets: Tensor, conf: Tensor, model_kps: Tens
     return PoseEstimate(R, t, kps, Rc, tc, res, w)
 
 
-def n_candidates(K: int) -> int:
-    """C(K, 3), the size of the solver bank."""
-    return math.comb(K, 3)
+def n_candidates(K: int, sizes: tuple[int, ...] = MINIMAL_BANK) -> int:
+    """The size of the solver bank: C(K, 3), or the sum of C(K, size) over ``sizes``."""
+    return sum(math.comb(K, s) for s in check_bank_sizes(sizes, K))

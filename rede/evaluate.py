@@ -335,10 +335,26 @@ def eval_source(pe, data_root: Path, split: str | None, data_format: str = "bop"
     raise UserError(f"unknown data format {data_format!r}; choose one of {DATA_FORMATS}")
 
 
+def residual_point_settings(value: str | int) -> dict:
+    """``--residual-points``: ``"all"`` or N -> the EstimatorSettings fields
+    ``n_residual_points`` (N scene points) and ``n_model_points`` (2N model points, the
+    defaults' ratio); raises UserError naming the value otherwise."""
+    if str(value).lower() == "all":
+        return {"n_residual_points": None, "n_model_points": None}
+    try:
+        n = int(value)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise UserError(f"--residual-points wants 'all' or a positive number, got {value!r}")
+    return {"n_residual_points": n, "n_model_points": 2 * n}
+
+
 def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
              estimator: str = "doe", mask: str = "gt", *, data_format: str = "bop",
              targets: str | Path | None = None, frames=None, models: str | Path | None = None,
              doe_keypoints: bool = True, temperature: float | None = None,
+             bank_sizes: tuple[int, ...] | None = None, residual_points: str | int | None = None,
              refine: bool | None = None, refine_iterations: int | None = None,
              icp: bool = False, icp_iterations: int | None = None, multi_start: bool = False,
              multi_start_options: dict | None = None,
@@ -352,9 +368,11 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
     ``keyframe``) with the models of ``models`` (see the module docstring).  ``refine``,
     ``refine_iterations``, ``icp``, ``icp_iterations``: as
     :meth:`rede.api.PoseEstimator.from_checkpoint` (default: refine when the checkpoint has
-    a refiner, no ICP); ``multi_start``: finish with multi-start ICP and pose verification
-    instead (:mod:`rede.multistart`), with ``multi_start_options`` (MultiStartConfig fields)
-    over its defaults.
+    a refiner, no ICP); ``bank_sizes``, ``residual_points``: the DOE bank's subset sizes and
+    how many scene / model points score its candidates (an int, or ``"all"``), over the
+    :class:`rede.api.EstimatorSettings` defaults; ``multi_start``: finish with multi-start
+    ICP and pose verification instead (:mod:`rede.multistart`), with
+    ``multi_start_options`` (MultiStartConfig fields) over its defaults.
 
     Returns the report: {"settings", "objects" [row], "mean" row, "all" row, "failed",
     "occlusion" {criterion: curve}, "samples" {key: list}, "table" (text)}; writes it as JSON
@@ -366,6 +384,8 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
     """
     import dataclasses
 
+    import torch
+
     from rede import plots
     from rede.api import PoseEstimator
     from rede.data import PoseDataset
@@ -376,6 +396,10 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
                 "multi_start": bool(multi_start)}
     if temperature is not None:
         settings["temperature"] = float(temperature)
+    if bank_sizes is not None:
+        settings["bank_sizes"] = tuple(bank_sizes)
+    if residual_points is not None:
+        settings.update(residual_point_settings(residual_points))
     pe = PoseEstimator.from_checkpoint(ckpt, device=device, method=estimator, refine=refine,
                                        refine_iterations=refine_iterations, icp=icp,
                                        icp_iterations=icp_iterations,
@@ -415,6 +439,8 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
                      "estimator": estimator, "mask": mask,
                      "has_refiner": pe.refiner is not None,
                      **dataclasses.asdict(pe.settings),
+                     "bank_sizes": pe.settings.bank(
+                         pe.keypoints(torch.as_tensor(pe.obj_ids[:1])).shape[1]),
                      **({"multi_start_config": dataclasses.asdict(pe.multi_start_cfg)}
                         if pe.settings.multi_start else {}),
                      "max_samples": max_samples, "n_samples": int(len(indices)),
@@ -510,6 +536,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--doe-keypoints", action=argparse.BooleanOptionalAction, default=True,
                    help="confidence-weighted keypoints (--no-doe-keypoints: plain mean)")
     p.add_argument("--temperature", type=float, help="DOE softmax temperature, metres")
+    p.add_argument("--bank-sizes", type=int, nargs="+", metavar="SIZE",
+                   help="keypoint subset sizes of the DOE solver bank, e.g. '3' (the paper's "
+                        "minimal bank) or '3 7 8 9' (default: rede.api.EstimatorSettings)")
+    p.add_argument("--residual-points", metavar="N|all",
+                   help="scene points (and twice as many model points) that score the DOE "
+                        "candidates, or 'all' (default: rede.api.EstimatorSettings)")
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
                    help="apply the checkpoint's iterative refiner (default: when it has one)")
     p.add_argument("--refine-iterations", type=int,
@@ -580,7 +612,8 @@ def run(args) -> int:
     report = evaluate(args.ckpt, args.data_root, args.split, args.estimator,
                       args.mask or "gt", data_format=args.data_format, targets=args.targets,
                       frames=args.frames, models=args.models, doe_keypoints=args.doe_keypoints,
-                      temperature=args.temperature, refine=args.refine,
+                      temperature=args.temperature, bank_sizes=args.bank_sizes,
+                      residual_points=args.residual_points, refine=args.refine,
                       refine_iterations=args.refine_iterations, icp=args.icp,
                       icp_iterations=args.icp_iterations, multi_start=args.multi_start,
                       multi_start_options=multi_start_options(args),

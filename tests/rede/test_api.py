@@ -145,6 +145,44 @@ def test_methods_and_settings(ckpt, root):
         EstimatorSettings(temperature=0.0)
 
 
+def test_larger_solver_bank_setting(ckpt, root, monkeypatch):
+    """bank_sizes reaches the DOE: the tiny model still fits its training frame with the
+    larger bank, and bad sizes are a ConfigError naming the value."""
+    import rede.doe as doe
+    rgb, depth, K, masks, poses = load_frame(root)
+    est = PoseEstimator.from_checkpoint(ckpt, bank_sizes=[3, 8, 9], n_residual_points=None,
+                                        n_model_points=None)
+    assert est.settings.bank_sizes == (3, 8, 9)
+    sizes_seen, real = [], doe.solver_bank
+
+    def spy(model_kps, pred_kps, sizes=doe.MINIMAL_BANK):
+        sizes_seen.append(sizes)
+        return real(model_kps, pred_kps, sizes)
+    monkeypatch.setattr(doe, "solver_bank", spy)
+    out = est.estimate(rgb, depth, K, masks)
+    assert sizes_seen == [(3, 8, 9)]
+    for obj_id, (R, t, _) in out.items():
+        T = poses[obj_id]
+        pts = np.array(est.objects[obj_id].model_points)
+        assert metrics.adds(R, t, T[:3, :3], T[:3, 3], pts) < 0.02
+    for bad in ([2, 3], [3, 3], []):
+        with pytest.raises(ConfigError, match="bank sizes"):
+            EstimatorSettings(bank_sizes=bad)
+    default = EstimatorSettings()
+    assert default.bank_sizes is None and default.bank(9) == doe.inference_bank(9)
+    assert default.n_residual_points is None and default.n_model_points is None
+
+
+def test_residual_points_option():
+    from rede.core.errors import UserError
+    from rede.evaluate import residual_point_settings
+    assert residual_point_settings("all") == {"n_residual_points": None, "n_model_points": None}
+    assert residual_point_settings("64") == {"n_residual_points": 64, "n_model_points": 128}
+    for bad in ("0", "-3", "some"):
+        with pytest.raises(UserError, match="--residual-points"):
+            residual_point_settings(bad)
+
+
 def test_estimate_batch_matches_the_frame_api(root, estimator):
     """The frame API and the batch API are one code path: same crops -> same poses."""
     from rede.data import crop_and_sample

@@ -150,6 +150,46 @@ def test_solver_bank_order_and_exact_candidates(box):
         assert torch.allclose(Rc[:, c], Rr) and torch.allclose(tc[:, c], tr)
 
 
+def test_larger_bank_holds_the_minimal_fits_then_each_larger_size(box):
+    inp, R, t, _ = _case(box, seed=5)
+    noisy = transform_points(R, t, inp["model_kps"]) + 0.01 * torch.randn(
+        1, K, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    Rm, tm = doe.solver_bank(inp["model_kps"], noisy)
+    Rc, tc = doe.solver_bank(inp["model_kps"], noisy, (3, 8, K))
+    assert Rc.shape == (1, 84 + 9 + 1, 3, 3) == (1, doe.n_candidates(K, (3, 8, K)), 3, 3)
+    assert torch.equal(Rc[:, :84], Rm) and torch.equal(tc[:, :84], tm)
+    Rs, ts = doe.kabsch(inp["model_kps"], noisy)          # the last candidate: one SVD
+    assert torch.allclose(Rc[:, -1], Rs) and torch.allclose(tc[:, -1], ts)
+    first_8 = list(range(K - 1))                          # combinations order: 0..7 first
+    Rr, tr = doe.kabsch(inp["model_kps"][:, first_8], noisy[:, first_8])
+    assert torch.allclose(Rc[:, 84], Rr) and torch.allclose(tc[:, 84], tr)
+    for bad in ((), (2,), (3, 3), (3, K + 1), ("x",)):
+        with pytest.raises(UserError):
+            doe.solver_bank(inp["model_kps"], noisy, bad)
+
+
+def test_inference_bank_sizes():
+    assert doe.inference_bank(9) == (3, 7, 8, 9) and doe.n_candidates(9, (3, 7, 8, 9)) == 130
+    assert doe.inference_bank(5) == (3, 4, 5) and doe.inference_bank(4) == (3, 4)
+    assert doe.inference_bank(3) == (3,)
+
+
+def test_a_bank_with_the_all_keypoint_fit_never_scores_worse_than_it(box):
+    """With the one-SVD pose among the candidates and a hard arg-min, DOE picks a candidate
+    whose residual is at most the SVD pose's; the minimal bank alone may not hold one."""
+    for seed in range(60, 64):
+        inp, R, t, _ = _case(box, seed, kp_noise=0.004, n_outliers=1)
+        est = doe.estimate_pose(**inp, bank_sizes=(3, K), temperature=1e-9)
+        assert est.residuals.shape == (1, 85)
+        svd = doe.estimate_pose(**inp, method="svd")
+        res_svd = doe.candidate_residuals(svd.R[:, None], svd.t[:, None],
+                                          inp["model_points"], inp["points"])
+        assert torch.allclose(est.residuals[:, -1], res_svd[:, 0])
+        res_pick = doe.candidate_residuals(est.R[:, None], est.t[:, None],
+                                           inp["model_points"], inp["points"])
+        assert res_pick.item() <= res_svd.item() + 1e-9
+
+
 def test_candidate_residuals_equal_brute_force_reference():
     rng = np.random.default_rng(5)
     Bn, C, N, M = 2, 7, 60, 90

@@ -64,6 +64,33 @@ def test_ablations_change_the_poses(root, ckpt):
             assert rep["settings"]["method" if k == "estimator" else k] == v
 
 
+def test_the_bank_and_residual_point_options_reach_the_solver(root, ckpt):
+    from rede.doe import inference_bank
+    base = evaluate(ckpt, root, SPLIT, "doe", max_samples=8)
+    assert list(base["settings"]["bank_sizes"]) == list(inference_bank(9))
+    assert base["settings"]["n_residual_points"] is None
+    paper = evaluate(ckpt, root, SPLIT, "doe", max_samples=8, bank_sizes=(3,),
+                     residual_points="32")
+    assert list(paper["settings"]["bank_sizes"]) == [3]
+    assert (paper["settings"]["n_residual_points"], paper["settings"]["n_model_points"]) == \
+        (32, 64)
+    assert paper["samples"]["obj_id"] == base["samples"]["obj_id"]
+    assert not np.allclose(paper["samples"]["add"], base["samples"]["add"])
+
+
+def test_cli_bank_options(root, ckpt, tmp_path):
+    path = tmp_path / "r.json"
+    assert main(["eval", "--data", str(root), "--split", SPLIT, "--ckpt", str(ckpt),
+                 "--max-samples", "4", "--bank-sizes", "3", "8", "9", "--residual-points", "all",
+                 "--json", str(path), "--quiet"]) == 0
+    settings = json.loads(path.read_text())["settings"]
+    assert settings["bank_sizes"] == [3, 8, 9] and settings["n_model_points"] is None
+    with pytest.raises(SystemExit):      # argparse: sizes are integers
+        main(["eval", "--data", str(root), "--ckpt", str(ckpt), "--bank-sizes", "x"])
+    assert main(["eval", "--data", str(root), "--split", SPLIT, "--ckpt", str(ckpt),
+                 "--bank-sizes", "2", "--quiet"]) != 0          # a clear error, not a crash
+
+
 def test_noisy_masks_are_deterministic(root, ckpt):
     a = evaluate(ckpt, root, SPLIT, mask="noisy", max_samples=6, seed=3)
     b = evaluate(ckpt, root, SPLIT, mask="noisy", max_samples=6, seed=3)
