@@ -656,6 +656,7 @@ def _open_run(cfg: TrainConfig, data_root, split: str, out_dir: Path, progress: 
     from rede.core.atomic import atomic_write_bytes
     from rede.data import worker_init_fn
     from rede.distributed import ShardSampler, unwrap
+    from rede.doe import MINIMAL_BANK
     from rede.network import REDENet
 
     last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
@@ -698,7 +699,10 @@ def _open_run(cfg: TrainConfig, data_root, split: str, out_dir: Path, progress: 
             scaler.load_state_dict(state["extra"]["grad_scaler"])
     val_hist = [h["val_add_s_auc"] for h in history if h.get("val_add_s_auc") is not None]
 
+    # the pose loss and the validation keep the paper's minimal bank (the inference default,
+    # rede.doe.inference_bank, is larger): every run's loss and log stay comparable
     settings = EstimatorSettings(method="doe", temperature=cfg.temperature,
+                                 bank_sizes=MINIMAL_BANK,
                                  n_residual_points=cfg.n_residual_points,
                                  n_model_points=cfg.n_residual_model_points, seed=cfg.seed,
                                  residual_grad=cfg.pose_weight_gradient)

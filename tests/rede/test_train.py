@@ -89,6 +89,21 @@ def test_run_folder_log_and_best_checkpoint(trained):
     assert last["config"]["network"]["n_objects"] == 2
 
 
+def test_the_pose_loss_and_validation_use_the_minimal_bank(root, tmp_path, monkeypatch):
+    """Training keeps the paper's 84 minimal fits although inference defaults to a larger
+    bank (rede.doe.inference_bank): a run's loss and validation log stay comparable."""
+    import rede.doe as doe
+    sizes_seen, real = set(), doe.solver_bank
+
+    def spy(model_kps, pred_kps, sizes=doe.MINIMAL_BANK):
+        sizes_seen.add(tuple(sizes))
+        return real(model_kps, pred_kps, sizes)
+    monkeypatch.setattr(doe, "solver_bank", spy)
+    cfg = fixtures_rede.tiny_config(epochs=2, pose_loss_start_epoch=1, max_steps_per_epoch=2)
+    train(cfg, root, fixtures_rede.SPLIT, tmp_path / "run", progress=False)
+    assert sizes_seen == {doe.MINIMAL_BANK}
+
+
 def test_resume_after_interruption_matches_straight_run(root, tmp_path):
     cfg = fixtures_rede.tiny_config(epochs=3, pose_loss_start_epoch=2, max_steps_per_epoch=3)
     train(cfg, root, fixtures_rede.SPLIT, tmp_path / "straight", progress=False)
