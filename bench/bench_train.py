@@ -1,14 +1,16 @@
 """Training throughput: samples per second of ``rede train``'s loop, with and without the
 crop cache.
 
-    python bench/bench_train.py --data data/ycb_sim [--steps 60] [--workers 2] [--threads 1]
+    python bench/bench_train.py --data data/ycb_sim [--steps 60] [--workers 2] [--threads 1] [--amp]
 
 Runs the library's training loop (:func:`rede.train.train`, the shipped recipe
 ``configs/ycb_sim/train.yaml``, no validation) for ``--steps`` steps twice: decoding every
 sample's frame (``crop_cache: false``, how the first models were trained) and from the crop
 cache (:mod:`rede.crop_cache`, built before the timing starts, once per data set and crop
 setting).  The offset loss alone is timed (``--pose-loss`` adds the DOE pose loss from the
-first step).  Prints samples/s of each and their ratio (target: at least 3x).
+first step).  ``--amp`` adds a third arm: the crop cache with the network under bf16
+autocast (``amp: true``; on the CPU, bf16).  Prints samples/s of each and their ratio to
+decoding frames (target: at least 3x).
 """
 from __future__ import annotations
 
@@ -34,6 +36,8 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--pose-loss", action="store_true", help="time the pose loss too")
     p.add_argument("--config", type=Path, help="TrainConfig YAML (default: the recipe)")
+    p.add_argument("--amp", action="store_true",
+                   help="also time the crop cache with bf16 autocast (amp: true)")
     a = p.parse_args(argv)
 
     import torch
@@ -55,18 +59,21 @@ def main(argv=None) -> int:
                      progress=True)
     print(f"crop cache of {len(train_ds)} samples ready in {time.perf_counter() - t:.1f} s "
           f"(once per data set)")
+    arms = [("decoding frames", False, False), ("crop cache", True, False)]
+    if a.amp:
+        arms.append(("crop cache + bf16", True, True))
     rates = {}
-    for cached in (False, True):
-        cfg = dataclasses.replace(base, crop_cache=cached)
+    for name, cached, amp in arms:
+        cfg = dataclasses.replace(base, crop_cache=cached, amp=amp, amp_dtype="bf16")
         with tempfile.TemporaryDirectory() as tmp:
             t = time.perf_counter()
             res = train(cfg, a.data, a.split, Path(tmp) / "run", progress=False)
             dt = time.perf_counter() - t
-        rates[cached] = res["step"] * cfg.batch_size / dt
-        print(f"{'crop cache' if cached else 'decoding frames':16s}: {res['step']} steps of "
-              f"{cfg.batch_size} in {dt:6.1f} s = {rates[cached]:6.1f} samples/s "
-              f"({a.workers} workers, {a.threads} torch thread(s))")
-    print(f"ratio {rates[True] / rates[False]:.2f}x")
+        rates[name] = res["step"] * cfg.batch_size / dt
+        print(f"{name:18s}: {res['step']} steps of {cfg.batch_size} in {dt:6.1f} s = "
+              f"{rates[name]:6.1f} samples/s ({a.workers} workers, {a.threads} torch thread(s))")
+    for name, _, _ in arms[1:]:
+        print(f"ratio {name} / decoding frames: {rates[name] / rates['decoding frames']:.2f}x")
     return 0
 
 

@@ -39,9 +39,11 @@ configured ``batch_size`` is the global batch, so a configuration means the same
 ``N``); :class:`rede.distributed.ShardSampler` deals each epoch's shuffled order out to the
 processes so that a step sees the same samples as in one process.  Rank 0 alone prints,
 logs and writes the run folder; epoch losses are averaged over the processes and validation
-is split between them (:mod:`rede.distributed`).  ``amp`` turns on mixed precision on CUDA
-(``torch.autocast`` around the network, bf16 or fp16 with a ``GradScaler``; the DOE and the
-loss stay in float32); it is ignored on the CPU.
+is split between them (:mod:`rede.distributed`).  ``amp`` turns on mixed precision
+(``torch.autocast`` around the network; the DOE and the loss stay in float32): on CUDA bf16,
+or fp16 with a ``GradScaler``; on the CPU bf16 only (fp16 autocast there is an error):
+faster on CPUs with native bf16 (``avx512_bf16`` / AMX; docs/learning.md, "bf16 on the
+CPU"), slower on those without, which a warning says.
 
 This module imports torch lazily: ``add_arguments`` (the ``rede`` CLI) stays cheap.
 """
@@ -182,7 +184,7 @@ class TrainOptions:
     tensorboard: bool = field(default=False, metadata={
         "help": "also write TensorBoard events (when tensorboard is installed)"})
     amp: bool = field(default=False, metadata={
-        "help": "mixed precision on CUDA (autocast; ignored on the CPU)"})
+        "help": "mixed precision: autocast the network (CUDA: amp_dtype; CPU: bf16 only)"})
     amp_dtype: str = field(default="bf16", metadata={
         "help": "autocast dtype: bf16, or fp16 with a GradScaler", "choices": AMP_DTYPES})
     dist_backend: str = field(default="auto", metadata={
@@ -600,11 +602,31 @@ def local_batch_size(batch_size: int, world_size: int) -> int:
     return batch_size // world_size
 
 
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU computes bf16 natively (``avx512_bf16`` or AMX in /proc/cpuinfo);
+    False where that cannot be read."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
 def _amp(cfg: TrainConfig, device):
     """-> (autocast dtype or None, GradScaler or None) for ``cfg.amp`` on ``device``."""
     import torch
 
-    if not cfg.amp or device.type != "cuda":
+    if not cfg.amp:
+        return None, None
+    if device.type == "cpu":
+        if cfg.amp_dtype != "bf16":
+            raise ConfigError(f"amp_dtype {cfg.amp_dtype!r} is not supported on the CPU "
+                              f"(autocast there takes bf16): use --amp-dtype bf16 or --no-amp")
+        if not cpu_has_native_bf16():
+            logger.warning("amp on the CPU: this CPU has no native bf16 (avx512_bf16 / AMX); "
+                           "bf16 steps will be slower than float32 ones")
+        return torch.bfloat16, None
+    if device.type != "cuda":
         return None, None
     if cfg.amp_dtype == "bf16":
         if not torch.cuda.is_bf16_supported():

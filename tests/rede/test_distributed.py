@@ -211,11 +211,14 @@ def test_replicas_stay_in_sync(runs):
 
 
 # --------------------------------------------------------------------------- mixed precision
-def test_amp_is_off_on_the_cpu():
+def test_amp_on_the_cpu_is_bf16_autocast_without_a_scaler():
     from rede.train import _amp
 
-    cfg = fixtures_rede.tiny_config(amp=True, amp_dtype="fp16")
-    assert _amp(cfg, torch.device("cpu")) == (None, None)
+    cpu = torch.device("cpu")
+    assert _amp(fixtures_rede.tiny_config(amp=False), cpu) == (None, None)
+    assert _amp(fixtures_rede.tiny_config(amp=True, amp_dtype="bf16"), cpu) == (torch.bfloat16, None)
+    with pytest.raises(ConfigError, match="'fp16' is not supported on the CPU"):
+        _amp(fixtures_rede.tiny_config(amp=True, amp_dtype="fp16"), cpu)
     with pytest.raises(ConfigError, match="amp_dtype"):
         fixtures_rede.tiny_config(amp_dtype="fp8")
 

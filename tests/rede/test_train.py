@@ -104,6 +104,30 @@ def test_the_pose_loss_and_validation_use_the_minimal_bank(root, tmp_path, monke
     assert sizes_seen == {doe.MINIMAL_BANK}
 
 
+@pytest.mark.parametrize("amp", [False, True])
+def test_amp_on_the_cpu_runs_the_network_under_bf16_autocast(root, tmp_path, monkeypatch, amp):
+    """``amp: true`` on the CPU autocasts the network's forward to bf16 (and only it: the
+    weights, the loss and the checkpoint stay float32); without it nothing is autocast."""
+    from rede.network import REDENet
+    seen, real = [], REDENet.forward
+
+    def spy(self, *args, **kwargs):
+        seen.append((torch.is_autocast_enabled("cpu"), torch.get_autocast_dtype("cpu")))
+        return real(self, *args, **kwargs)
+    monkeypatch.setattr(REDENet, "forward", spy)
+    cfg = fixtures_rede.tiny_config(epochs=2, pose_loss_start_epoch=1, max_steps_per_epoch=2,
+                                    amp=amp, device="cpu")
+    train(cfg, root, fixtures_rede.SPLIT, tmp_path / "run", progress=False)
+    state = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert state["step"] == 4 and all(np.isfinite(h["loss"]) for h in state["history"])
+    training = seen[:2]                      # the first epoch's two steps (then validation)
+    if amp:
+        assert training == [(True, torch.bfloat16)] * 2
+    else:
+        assert seen and not any(on for on, _ in seen)
+    assert all(v.dtype == torch.float32 for v in state["model"].values() if v.is_floating_point())
+
+
 def test_resume_after_interruption_matches_straight_run(root, tmp_path):
     cfg = fixtures_rede.tiny_config(epochs=3, pose_loss_start_epoch=2, max_steps_per_epoch=3)
     train(cfg, root, fixtures_rede.SPLIT, tmp_path / "straight", progress=False)
