@@ -205,7 +205,7 @@ def solvers(pe, drops, seed: int, scorings=()):
         ar = torch.arange(len(best))
         return Rc[ar, best], tc[ar, best]
 
-    K = pe.keypoints(torch.as_tensor(pe.obj_ids[:1])).shape[1]
+    K = pe.n_keypoints
     pts = lambda n: "all" if n is None else n                     # noqa: E731
     out = {"one SVD over all keypoints": svd,
            f"DOE, minimal bank (C({K},3))": doe(MINIMAL_BANK, *MINIMAL_ROW_POINTS),

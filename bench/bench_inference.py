@@ -151,10 +151,9 @@ def main(argv: list[str] | None = None) -> int:
                                                    np.random.default_rng(0)), device,
                            args.repeats)
     M = est.model_points(torch.tensor(est.obj_ids[:1])).shape[1]
-    K_kps = est.keypoints(torch.tensor(est.obj_ids[:1])).shape[1]
     print(f"device {device}, {torch.get_num_threads()} threads, preset "
           f"{est.model.cfg.preset}, N={cfg.num_points} points, {cfg.crop_size} px crops, "
-          f"M={M} model points, method {s.method}, bank sizes {s.bank(K_kps)}, residual "
+          f"M={M} model points, method {s.method}, bank sizes {est.bank_sizes}, residual "
           f"subsets {s.n_residual_points} scene / {s.n_model_points} model points, refiner "
           f"{est.refiner.cfg.preset} x {n_refine}, ICP <= {s.icp_iterations} it.; median of {args.repeats}")
     print(f"crop_and_sample (640x480 frame, 120 px object): {crop_ms:.2f} ms per object")

@@ -313,6 +313,16 @@ class PoseEstimator:
     def obj_ids(self) -> list[int]:
         return self.objects.obj_ids
 
+    @property
+    def n_keypoints(self) -> int:
+        """K, the model keypoints per object."""
+        return self._kps.shape[1]
+
+    @property
+    def bank_sizes(self) -> tuple[int, ...]:
+        """The DOE bank's subset sizes this estimator solves with (``settings.bank(K)``)."""
+        return self.settings.bank(self.n_keypoints)
+
     # ---------------------------------------------------------------- batches
     def head_index(self, obj_id: Tensor) -> Tensor:
         """(B,) obj_ids -> (B,) int64 head indices; InputError for an unknown id."""

@@ -384,8 +384,6 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
     """
     import dataclasses
 
-    import torch
-
     from rede import plots
     from rede.api import PoseEstimator
     from rede.data import PoseDataset
@@ -439,8 +437,7 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
                      "estimator": estimator, "mask": mask,
                      "has_refiner": pe.refiner is not None,
                      **dataclasses.asdict(pe.settings),
-                     "bank_sizes": pe.settings.bank(
-                         pe.keypoints(torch.as_tensor(pe.obj_ids[:1])).shape[1]),
+                     "bank_sizes": pe.bank_sizes,
                      **({"multi_start_config": dataclasses.asdict(pe.multi_start_cfg)}
                         if pe.settings.multi_start else {}),
                      "max_samples": max_samples, "n_samples": int(len(indices)),
