@@ -16,6 +16,8 @@ The network runs once over the samples; then the pose is solved from its keypoin
   ``median``, ``inlier:T`` (the fraction of scene points farther than T), and ``colour:L``
   (the mean distance to the dense textured surface samples minus L metres times the colour
   correlation of the points within 1 cm, as :mod:`rede.multistart` verifies hypotheses);
+- the default path at other softmax temperatures of the candidate weights (``--temperatures``,
+  metres; the default: ``rede.doe.INFERENCE_TEMPERATURE``);
 - the **oracle pick**: the candidate of the bank (minimal fits + the all-K fit) with the
   smallest ADD(-S) error, an upper bound on what any scoring of this bank can reach.
 
@@ -163,7 +165,7 @@ def scoring(pe, spec: str):
     return solve
 
 
-def solvers(pe, drops, seed: int, scorings=()):
+def solvers(pe, drops, seed: int, scorings=(), temperatures=()):
     """{name: solve(batch) -> (R, t)} of the compared pose solvers."""
     from rede import metrics
     from rede.doe import (
@@ -185,10 +187,10 @@ def solvers(pe, drops, seed: int, scorings=()):
     def svd(b):
         return kabsch(b["model_kps"], kps_of(b))
 
-    def doe(sizes, n_scene, n_model):
+    def doe(sizes, n_scene, n_model, temperature=s.temperature):
         def solve(b):
             est = estimate_pose(b["points"], b["offsets"], b["conf"], b["model_kps"],
-                                b["model_points"], temperature=s.temperature,
+                                b["model_points"], temperature=temperature,
                                 doe_keypoints=s.doe_keypoints, bank_sizes=sizes,
                                 n_residual_points=n_scene, n_model_points=n_model, generator=g)
             return est.R, est.t
@@ -218,6 +220,9 @@ def solvers(pe, drops, seed: int, scorings=()):
             sizes, s.n_residual_points, s.n_model_points)
     for spec in scorings:
         out[f"DOE, minimal bank, scored by {spec}, all points"] = scoring(pe, spec)
+    for temp in temperatures:
+        out[f"DOE, default path, temperature {temp * 1000:g} mm"] = doe(
+            s.bank(K), s.n_residual_points, s.n_model_points, temp)
     out["oracle pick among the minimal fits + all-K fit"] = oracle
     return out
 
@@ -239,9 +244,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scoring", nargs="*", default=[], metavar="SPEC",
                    help="other scorings of the minimal bank: mean, median, trunc:T, inlier:T "
                         "(T metres), colour:L (L metres per unit of colour correlation)")
+    p.add_argument("--temperatures", type=float, nargs="*", default=[], metavar="T",
+                   help="the default path at these softmax temperatures of the candidate "
+                        "weights, metres (the default path's own: rede.doe.INFERENCE_TEMPERATURE)")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--seed", type=int, default=0, help="run seed (validation scenes, subsets)")
     args = p.parse_args(argv)
+    if any(not t > 0 for t in args.temperatures):
+        p.error(f"--temperatures must be > 0 metres, got {args.temperatures}")
     torch.set_num_threads(1)
 
     from rede.api import PoseEstimator
@@ -266,7 +276,8 @@ def main(argv: list[str] | None = None) -> int:
           f"(no refiner, no ICP)")
     print(f"{'pose solver':52s} {'ADD-S AUC':>9s} {'ADD(-S) AUC':>11s} {'<0.1d':>6s} "
           f"{'rot med':>7s} {'ms/obj':>6s}")
-    for name, solve in solvers(pe, args.drop, args.seed, args.scoring).items():
+    for name, solve in solvers(pe, args.drop, args.seed, args.scoring,
+                               args.temperatures).items():
         r = score(pe, batches, solve)
         print(f"{name:52s} {r['adds_auc']:9.2f} {r['add_s_auc']:11.2f} "
               f"{r['add_s_below_01d']:6.2f} {r['rot_median_deg']:7.1f} {r['ms_per_object']:6.1f}",

@@ -183,7 +183,10 @@ def confidence_loss(points: Tensor, offsets: Tensor, conf: Tensor, kp_targets: T
 
     points (B, N, 3), offsets / kp_targets (B, N, K, 3), conf (B, N, K) >= 0, symmetric (B,)
     bool -> scalar. Symmetric samples are left out (their votes may rightly point at a
-    symmetry-equivalent keypoint set); 0 when every sample is symmetric.
+    symmetry-equivalent keypoint set); 0 when every sample is symmetric, still tied to
+    ``conf`` (with a zero gradient) so that every step reaches the confidence head: under
+    torchrun, DistributedDataParallel without ``find_unused_parameters`` needs every
+    parameter in every process's graph.
     """
     votes = (points.unsqueeze(-2) + offsets).detach()                     # (B, N, K, 3)
     truth = (points.unsqueeze(-2) + kp_targets.to(points.dtype)).mean(-3)  # (B, K, 3)
@@ -192,7 +195,7 @@ def confidence_loss(points: Tensor, offsets: Tensor, conf: Tensor, kp_targets: T
     w = conf / (conf.sum(-2, keepdim=True) + CONFIDENCE_EPS)
     err = safe_norm((w.unsqueeze(-1) * votes).sum(-3) - truth)            # (B, K)
     keep = ~symmetric.to(torch.bool)
-    return err[keep].mean() if bool(keep.any()) else err.new_zeros(())
+    return err[keep].mean() if bool(keep.any()) else conf.sum() * 0.0
 
 
 def rede_loss(offsets: Tensor, kp_targets: Tensor, R: Tensor | None, t: Tensor | None,

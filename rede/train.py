@@ -236,6 +236,19 @@ def learning_rate(cfg: TrainOptions, epoch: int) -> float:
     return cfg.lr
 
 
+def every_step_trains_every_parameter(cfg: TrainOptions, start_epoch: int) -> bool:
+    """Whether every training step from 0-based ``start_epoch`` on gives every network
+    parameter a gradient.  The confidence head is the one part that can go without: it
+    learns only from the confidence loss (``loss.confidence_weight > 0``) or through the DOE
+    pose loss (``loss.use_pose_loss``, from ``pose_loss_start_epoch``).  Under torchrun,
+    DistributedDataParallel needs ``find_unused_parameters`` only where this is False; where
+    it is True that search is an extra pass over the autograd graph every step, which
+    PyTorch warns about in every process."""
+    if cfg.loss.confidence_weight > 0:
+        return True
+    return cfg.loss.use_pose_loss and start_epoch >= cfg.pose_loss_start_epoch
+
+
 def epoch_seed(seed: int, epoch: int, stream: int = 0, rank: int = 0) -> int:
     """A 63-bit seed for ``(seed, epoch, stream)`` (stream 0: shuffling, 1: DOE, 2: torch);
     processes of rank > 0 of a distributed run get their own streams 1 and 2."""
@@ -710,7 +723,9 @@ def _open_run(cfg: TrainConfig, data_root, split: str, out_dir: Path, progress: 
         model.load_state_dict(state["model"])
     elif cfg.init_from is not None:
         _init_weights(model, cfg.init_from, objects)
-    net = dist.wrap(model, cfg.sync_batchnorm)     # model itself in one process
+    net = dist.wrap(model, cfg.sync_batchnorm,     # model itself in one process
+                    find_unused_parameters=not every_step_trains_every_parameter(
+                        cfg, int(state["epoch"]) if state is not None else 0))
     model = unwrap(net)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start_epoch, step, history = 0, 0, []

@@ -136,7 +136,13 @@ def runs(tmp_path_factory):
     cfg = fixtures_rede.tiny_config(epochs=5, pose_loss_start_epoch=3, val_fraction=0.34,
                                     n_residual_points=None, n_residual_model_points=None)
     one = train(cfg, root, SPLIT, tmp / "one", progress=False)
-    cfg_file = tmp / "tiny.yaml"
+    proc = _train_in_two_processes(cfg, root, tmp / "two")
+    return root, cfg, one, tmp / "two", proc
+
+
+def _train_in_two_processes(cfg, root, out) -> subprocess.CompletedProcess:
+    """``rede train`` with ``cfg`` under ``torch.distributed.run``, two processes (gloo)."""
+    cfg_file = out.parent / f"{out.name}.yaml"
     cfg_file.write_text(yaml.safe_dump(to_dict(cfg)))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
@@ -144,10 +150,10 @@ def runs(tmp_path_factory):
     proc = subprocess.run(
         [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2",
          f"--master_port={_free_port()}", "-m", "rede.cli", "train", "--data", str(root),
-         "--split", SPLIT, "--out", str(tmp / "two"), "--config", str(cfg_file)],
+         "--split", SPLIT, "--out", str(out), "--config", str(cfg_file)],
         cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    return root, cfg, one, tmp / "two", proc
+    return proc
 
 
 def test_two_processes_write_one_run_folder(runs):
@@ -208,6 +214,39 @@ def test_replicas_stay_in_sync(runs):
         assert last[f"val_{k}"] == pytest.approx(val[k], abs=1e-3), k
     aucs = [h["val_add_s_auc"] for h in state["history"]]
     assert len(set(np.round(aucs, 6))) > 1          # the metric moves: the check can fail
+
+
+def test_which_runs_leave_a_parameter_without_gradient():
+    """Only the confidence head can go without a gradient: before the pose loss, unless the
+    confidence loss trains it."""
+    from rede.loss import LossConfig
+    from rede.train import every_step_trains_every_parameter as every
+
+    cfg = fixtures_rede.tiny_config(pose_loss_start_epoch=3)
+    assert not every(cfg, 0) and not every(cfg, 2)
+    assert every(cfg, 3) and every(cfg, 5)                      # resumed after the switch
+    with_conf = dataclasses.replace(cfg, loss=LossConfig(confidence_weight=1.0))
+    assert every(with_conf, 0)
+    no_pose = dataclasses.replace(cfg, loss=LossConfig(use_pose_loss=False))
+    assert not every(no_pose, 5)
+
+
+def test_two_processes_skip_the_unused_parameter_search_when_all_train(runs, tmp_path):
+    """With the confidence loss on from the first step, DDP runs without
+    ``find_unused_parameters``: a parameter without gradient would stop the run with
+    DDP's reduction error, and PyTorch's warning about a needless search is gone.  The
+    shared run (pose loss from epoch 3, so the confidence head idles at first) still needs
+    the search: it would stop with that error without it."""
+    from rede.loss import LossConfig
+
+    root, cfg, _, _, _ = runs
+    warning = "find_unused_parameters=True was specified"   # printed by every such run before
+    cfg = dataclasses.replace(cfg, epochs=2, max_steps_per_epoch=3, val_fraction=0.0,
+                              loss=LossConfig(confidence_weight=1.0))
+    proc = _train_in_two_processes(cfg, root, tmp_path / "conf")
+    assert warning not in proc.stderr
+    state = load_checkpoint(tmp_path / "conf" / "last.pt")
+    assert state["epoch"] == 2 and all(np.isfinite(h["loss"]) for h in state["history"])
 
 
 # --------------------------------------------------------------------------- mixed precision

@@ -235,7 +235,7 @@ def test_confidence_loss_trains_only_the_confidences_towards_accurate_votes():
     assert offsets.grad is None or float(offsets.grad.abs().sum()) == 0.0   # votes detached
     g = logits.grad
     assert bool((g[:, :3] > 0).all()) and bool((g[:, 3:] < 0).all())   # descent favours good votes
-    assert float(loss) == pytest.approx(0.05 * 3 ** 0.5 / 2, rel=1e-3)
+    assert float(loss.detach()) == pytest.approx(0.05 * 3 ** 0.5 / 2, rel=1e-3)
 
 
 def test_confidence_loss_skips_symmetric_samples_and_joins_the_total():
@@ -243,8 +243,13 @@ def test_confidence_loss_skips_symmetric_samples_and_joins_the_total():
     points = torch.zeros(1, 4, 3)
     kp_targets = torch.ones(1, 4, 2, 3)
     offsets = kp_targets + 0.1
-    conf = torch.full((1, 4, 2), 0.25)
-    assert float(confidence_loss(points, offsets, conf, kp_targets, torch.ones(1, dtype=torch.bool))) == 0.0
+    conf = torch.full((1, 4, 2), 0.25, requires_grad=True)
+    zero = confidence_loss(points, offsets, conf, kp_targets, torch.ones(1, dtype=torch.bool))
+    assert float(zero) == 0.0
+    # still in the confidences' graph, with a zero gradient (DDP needs every parameter used)
+    zero.backward()
+    assert conf.grad is not None and not conf.grad.any()
+    conf = conf.detach()
     cfg = LossConfig(use_pose_loss=False, confidence_weight=2.0)
     out = rede_loss(offsets, kp_targets, None, None, torch.eye(3)[None], torch.zeros(1, 3),
                     torch.zeros(1, dtype=torch.bool), torch.zeros(1, 5, 3), cfg,
