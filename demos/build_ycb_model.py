@@ -5,7 +5,7 @@
 Stages (each resumes where an interrupted run stopped; all settings in configs/ycb_sim/):
 1. ``rede datagen`` the training split (seed 1000), a held-out test split of heavy clutter
    (6-10 objects per scene, seed 3000) and the further training splits that the fine-tunes
-   use (:data:`FINETUNES`; ``train2`` ... ``train5``, seeds 4000, 5000, 6000 and 7000);
+   use (:data:`FINETUNES`; ``train2`` ... ``train6``, seeds 4000, 5000, 6000, 7000 and 8000);
 2. ``rede train`` the light estimator (:data:`RUN`: configs/ycb_sim/train_confidence.yaml,
    one torch thread), resuming the run committed in ``checkpoints/ycb_light/confstart_run/``
    when there is one, then the fine-tunes of :data:`FINETUNES` (each ``--init-from`` the
@@ -44,6 +44,8 @@ FINETUNES: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("ycb_sim_train3", "train_longer.yaml", ("train2", "train3")),  # a seventh, + train3
     ("ycb_sim_train4", "train_longer.yaml", ("train2", "train3", "train4")),  # an eighth
     ("ycb_sim_train5", "train_longer.yaml", ("train2", "train3", "train4", "train5")),  # a ninth
+    ("ycb_sim_train6", "train_longer.yaml",
+     ("train2", "train3", "train4", "train5", "train6")),  # a tenth, + train6
 )
 
 
