@@ -189,10 +189,13 @@ def solvers(pe, drops, seed: int, scorings=(), temperatures=()):
 
     def doe(sizes, n_scene, n_model, temperature=s.temperature):
         def solve(b):
+            # all model points: the estimator's distance fields where its settings use them
+            field = pe.residual_field(pe.head_index(b["obj_id"])) if n_model is None else None
             est = estimate_pose(b["points"], b["offsets"], b["conf"], b["model_kps"],
                                 b["model_points"], temperature=temperature,
                                 doe_keypoints=s.doe_keypoints, bank_sizes=sizes,
-                                n_residual_points=n_scene, n_model_points=n_model, generator=g)
+                                n_residual_points=n_scene, n_model_points=n_model,
+                                residual_field=field, generator=g)
             return est.R, est.t
         return solve
 
@@ -247,6 +250,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--temperatures", type=float, nargs="*", default=[], metavar="T",
                    help="the default path at these softmax temperatures of the candidate "
                         "weights, metres (the default path's own: rede.doe.INFERENCE_TEMPERATURE)")
+    p.add_argument("--distance-field", type=int, default=None, metavar="N",
+                   help="the rows on all model points read the residuals from distance fields "
+                        "of N nodes per axis; 0: k-d-tree queries (default: "
+                        "rede.api.EstimatorSettings)")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--seed", type=int, default=0, help="run seed (validation scenes, subsets)")
     args = p.parse_args(argv)
@@ -259,7 +266,8 @@ def main(argv: list[str] | None = None) -> int:
     from rede.evaluate import evenly_spaced
     from rede.train import SceneSubset, split_scenes
 
-    pe = PoseEstimator.from_checkpoint(args.ckpt, refine=False)
+    fields = {} if args.distance_field is None else {"distance_field": args.distance_field or None}
+    pe = PoseEstimator.from_checkpoint(args.ckpt, refine=False, **fields)
     cfg = dataclasses.replace(pe.data_cfg, mask_source=args.mask, augment=False)
     source = BOPFrameSource(args.data, args.split, cfg.min_visib_fract, cfg.min_valid_points,
                             pe.obj_ids)
@@ -272,8 +280,10 @@ def main(argv: list[str] | None = None) -> int:
     indices = evenly_spaced(len(dataset), args.max_samples)
     batches = network_outputs(pe, dataset, indices, args.batch_size)
     n = sum(len(b["obj_id"]) for b in batches)
+    res = pe.settings.distance_field
+    res = "k-d tree" if res is None else f"distance field {res}^3"
     print(f"{args.ckpt}: {n} samples of {where}, {args.mask} masks, network alone "
-          f"(no refiner, no ICP)")
+          f"(no refiner, no ICP); residuals on all model points: {res}")
     print(f"{'pose solver':52s} {'ADD-S AUC':>9s} {'ADD(-S) AUC':>11s} {'<0.1d':>6s} "
           f"{'rot med':>7s} {'ms/obj':>6s}")
     for name, solve in solvers(pe, args.drop, args.seed, args.scoring,

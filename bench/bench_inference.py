@@ -77,6 +77,8 @@ def _estimator(args):
     if args.n_residual_model_points is not None:
         overrides["n_model_points"] = None if args.n_residual_model_points <= 0 \
             else args.n_residual_model_points
+    if args.distance_field is not None:
+        overrides["distance_field"] = args.distance_field or None
     if args.ckpt:
         return PoseEstimator.from_checkpoint(args.ckpt, device=args.device, **overrides)
     rng = np.random.default_rng(0)
@@ -118,6 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--method", choices=("doe", "svd", "ransac"), default="doe")
     p.add_argument("--bank-sizes", type=int, nargs="+", default=None, metavar="SIZE",
                    help="DOE solver bank subset sizes (default: rede.api.EstimatorSettings)")
+    p.add_argument("--distance-field", type=int, default=None, metavar="N",
+                   help="DOE residuals from distance fields of N nodes per axis; 0: k-d-tree "
+                        "queries (default: rede.api.EstimatorSettings)")
     p.add_argument("--n-residual-points", type=int, default=None,
                    help="scene points scoring the DOE candidates (0: all; default: the "
                         "estimator's setting)")
@@ -151,10 +156,12 @@ def main(argv: list[str] | None = None) -> int:
                                                    np.random.default_rng(0)), device,
                            args.repeats)
     M = est.model_points(torch.tensor(est.obj_ids[:1])).shape[1]
+    res = est.residual_field(est.head_index(torch.tensor(est.obj_ids[:1])))
+    res = "k-d tree" if res is None else f"distance field {s.distance_field}^3"
     print(f"device {device}, {torch.get_num_threads()} threads, preset "
           f"{est.model.cfg.preset}, N={cfg.num_points} points, {cfg.crop_size} px crops, "
           f"M={M} model points, method {s.method}, bank sizes {est.bank_sizes}, residual "
-          f"subsets {s.n_residual_points} scene / {s.n_model_points} model points, refiner "
+          f"subsets {s.n_residual_points} scene / {s.n_model_points} model points ({res}), refiner "
           f"{est.refiner.cfg.preset} x {n_refine}, ICP <= {s.icp_iterations} it.; median of {args.repeats}")
     print(f"crop_and_sample (640x480 frame, 120 px object): {crop_ms:.2f} ms per object")
     head = (f"{'B':>3} | {'network':>8} {'doe':>8} {'refiner':>8} {'icp':>8} {'it.':>4} "
@@ -181,7 +188,8 @@ def main(argv: list[str] | None = None) -> int:
                                      temperature=s.temperature, doe_keypoints=s.doe_keypoints,
                                      method=s.method, n_residual_points=s.n_residual_points,
                                      n_model_points=s.n_model_points,
-                                     bank_sizes=s.bank(kps.shape[-2]), generator=g)
+                                     bank_sizes=s.bank(kps.shape[-2]),
+                                     residual_field=est.residual_field(idx), generator=g)
 
             doe_ms, pose = timed(doe, device, args.repeats)
             ref_ms, (R, t) = timed(lambda: refine(est.refiner, batch["points"],

@@ -57,6 +57,7 @@ from rede.checkpoint import (
 from rede.core.config import ConfigError, from_dict
 from rede.core.errors import UserError
 from rede.data import DataConfig, crop_and_sample
+from rede.distance_field import DEFAULT_RESOLUTION as DEFAULT_FIELD_RESOLUTION
 from rede.doe import (
     INFERENCE_TEMPERATURE,
     METHODS,
@@ -99,6 +100,10 @@ class EstimatorSettings:
                 "code; a random subset is faster but its draw moves the pick)"})
     n_model_points: Optional[int] = field(default=None, metadata={
         "help": "model points scoring the DOE candidates (None: all)"})
+    distance_field: Optional[int] = field(default=DEFAULT_FIELD_RESOLUTION, metadata={
+        "help": "with all model points (n_model_points None): read the DOE residuals from a "
+                "distance field of each model cloud with this many grid nodes per axis, "
+                "built on first use (rede.distance_field; None: exact k-d-tree queries)"})
     ransac_iterations: int = field(default=128, metadata={"help": "RANSAC hypotheses"})
     ransac_threshold: float = field(default=0.02, metadata={
         "help": "RANSAC keypoint inlier threshold, metres"})
@@ -134,6 +139,9 @@ class EstimatorSettings:
                 self.bank_sizes = check_bank_sizes(self.bank_sizes)
             except PoseEstimationError as e:
                 raise ConfigError(str(e)) from None
+        if self.distance_field is not None and self.distance_field < 2:
+            raise ConfigError(f"distance_field must be >= 2 grid nodes per axis or None, got "
+                              f"{self.distance_field}")
         if self.refine_iterations is not None and self.refine_iterations < 0:
             raise ConfigError(f"refine_iterations must be >= 0, got {self.refine_iterations}")
         if self.icp_iterations < 0:
@@ -153,14 +161,16 @@ class EstimatorSettings:
 # --------------------------------------------------------------------------- the one code path
 def predict_pose(model: REDENet, rgb: Tensor, points: Tensor, choose: Tensor, obj_index: Tensor,
                  model_kps: Tensor | None, model_points: Tensor | None,
-                 settings: EstimatorSettings, generator: torch.Generator | None = None
+                 settings: EstimatorSettings, generator: torch.Generator | None = None,
+                 residual_field: tuple[Tensor, Tensor, Tensor] | None = None
                  ) -> tuple[dict, PoseEstimate | None]:
     """Network forward pass, then the pose solver (gradients flow when enabled).
 
     rgb (B, 3, S, S), points (B, N, 3) metres, choose (B, N), obj_index (B,) network head
     index, model_kps (B, K, 3), model_points (B, M, 3) model frame metres -> (network outputs
     dict, :class:`PoseEstimate`); the estimate is None when ``model_kps`` is None (the
-    offset-only warm-up of training).
+    offset-only warm-up of training); ``residual_field``: the model clouds' distance fields
+    for the DOE residuals (:meth:`PoseEstimator.residual_field`; None: k-d-tree queries).
     """
     out = model(rgb, points, choose, obj_index)
     if model_kps is None:
@@ -171,7 +181,8 @@ def predict_pose(model: REDENet, rgb: Tensor, points: Tensor, choose: Tensor, ob
                         method=s.method, n_residual_points=s.n_residual_points,
                         n_model_points=s.n_model_points, ransac_iterations=s.ransac_iterations,
                         ransac_threshold=s.ransac_threshold, residual_grad=s.residual_grad,
-                        bank_sizes=s.bank(model_kps.shape[-2]), generator=generator)
+                        bank_sizes=s.bank(model_kps.shape[-2]), residual_field=residual_field,
+                        generator=generator)
     return out, est
 
 
@@ -258,6 +269,7 @@ class PoseEstimator:
         self.multi_start_cfg = from_dict(MultiStartConfig, dict(multi_start_options or {}),
                                          "multi-start options")
         self._surfaces, self._dense = None, None
+        self._fields = None             # rede.distance_field.FieldTable, on first use
         cfg = data_cfg or DataConfig()
         if min_valid_points is not None:
             cfg = dataclasses.replace(cfg, min_valid_points=int(min_valid_points))
@@ -364,7 +376,8 @@ class PoseEstimator:
                 points = batch["points"].to(self.device)
                 out, est = predict_pose(self.model, batch["rgb"].to(self.device), points,
                                         batch["choose"].to(self.device), idx,
-                                        self._kps[idx], self._mp[idx], self.settings, generator)
+                                        self._kps[idx], self._mp[idx], self.settings, generator,
+                                        self.residual_field(idx))
                 R, t, refined, info = self._refine(idx, points, est.R, est.t,
                                                    out["embedding"], refine, icp, batch)
         finally:
@@ -496,6 +509,20 @@ class PoseEstimator:
             dict(iterations=s.icp_iterations, max_distance=s.icp_max_distance,
                  min_distance=s.icp_min_distance, trim=s.icp_trim),
             None if self._dense is None else self._dense[idx[rows]], verify_scene)
+
+    def residual_field(self, index: Tensor) -> tuple[Tensor, Tensor, Tensor] | None:
+        """Head indices (B,) -> the distance fields of their model clouds for the DOE
+        residuals (:class:`rede.distance_field.FieldTable`, built per object on first use),
+        or None where the settings score by k-d-tree queries (``distance_field`` None, a
+        model-point subset, or no DOE)."""
+        s = self.settings
+        if s.distance_field is None or s.n_model_points is not None or s.method != "doe":
+            return None
+        if self._fields is None or self._fields.resolution != s.distance_field:
+            from rede.distance_field import FieldTable
+
+            self._fields = FieldTable(self._mp, s.distance_field)
+        return self._fields(index)
 
     def model_points(self, obj_id: Tensor) -> Tensor:
         """(B,) obj_ids -> (B, M, 3) model points (model frame, metres) on the device."""

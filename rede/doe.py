@@ -214,6 +214,20 @@ def candidate_residuals(R: Tensor, t: Tensor, model_points: Tensor, scene_points
                                      backend).mean(-1)
 
 
+def candidate_field_residuals(R: Tensor, t: Tensor, scene_points: Tensor,
+                              field: tuple[Tensor, Tensor, Tensor]) -> Tensor:
+    """:func:`candidate_residuals` read from each object's distance field instead of
+    nearest-neighbour queries: R (B, C, 3, 3), t (B, C, 3), scene_points (B, N, 3), field
+    ``(grid (B, D, H, W), lo (B, 3), hi (B, 3))`` of the model clouds
+    (:class:`rede.distance_field.FieldTable`) -> residuals (B, C), metres."""
+    from rede.distance_field import field_distances
+
+    Bn, C = R.shape[:2]
+    N = scene_points.shape[-2]
+    local = inverse_transform_points(R, t, scene_points.unsqueeze(1))   # (B, C, N, 3)
+    return field_distances(*field, local.reshape(Bn, C * N, 3)).view(Bn, C, N).mean(-1)
+
+
 def candidate_point_distances(R: Tensor, t: Tensor, model_points: Tensor,
                               scene_points: Tensor, chunk_elements: int = CHUNK_ELEMENTS,
                               backend: str = "auto") -> Tensor:
@@ -360,6 +374,7 @@ def estimate_pose(points: Tensor, offsets: Tensor, conf: Tensor, model_kps: Tens
                   ransac_iterations: int = 128, ransac_threshold: float = 0.02,
                   residual_backend: str = "auto", residual_grad: bool = True,
                   bank_sizes: tuple[int, ...] = MINIMAL_BANK,
+                  residual_field: tuple[Tensor, Tensor, Tensor] | None = None,
                   generator: torch.Generator | None = None) -> PoseEstimate:
     """REDE pose from per-point keypoint votes.
 
@@ -378,6 +393,10 @@ def estimate_pose(points: Tensor, offsets: Tensor, conf: Tensor, model_kps: Tens
       step costs B * C(K,3) * N nearest-neighbour queries among M points, so this is the
       speed knob; ``residual_backend`` picks how they are found (see
       :func:`candidate_residuals`).
+    - ``residual_field``: ``(grid, lo, hi)`` of the model clouds' distance fields
+      (:class:`rede.distance_field.FieldTable`): the residuals are read from them
+      (:func:`candidate_field_residuals`, all model points; ``n_model_points`` must then be
+      None) instead of found by nearest-neighbour queries.
     - ``residual_grad``: False computes the residuals without gradient (the weights are
       then constants of the backward pass, as in the published REDE code): the pose's
       gradient reaches the keypoints through the candidate poses only.  Residuals on a few
@@ -400,15 +419,17 @@ def estimate_pose(points: Tensor, offsets: Tensor, conf: Tensor, model_kps: Tens
         R, t, inliers = ransac_pose(model_kps, kps, iterations=ransac_iterations,
                                     threshold=ransac_threshold, generator=generator)
         return PoseEstimate(R, t, kps, inliers=inliers)
+    if residual_field is not None and n_model_points is not None:
+        raise ValueError("estimate_pose: a residual_field scores on all model points; "
+                         "n_model_points must be None")
     Rc, tc = solver_bank(model_kps, kps, bank_sizes)
     scene = random_subset(points, n_residual_points, generator)
-    model = random_subset(model_points.to(kps.dtype), n_model_points, generator)
-    if residual_grad:
-        res = candidate_residuals(Rc, tc, model, scene, backend=residual_backend)
-    else:
-        with torch.no_grad():
-            res = candidate_residuals(Rc.detach(), tc.detach(), model.detach(), scene.detach(),
-                                      backend=residual_backend)
+    with torch.set_grad_enabled(residual_grad and torch.is_grad_enabled()):
+        if residual_field is not None:
+            res = candidate_field_residuals(Rc, tc, scene, residual_field)
+        else:
+            model = random_subset(model_points.to(kps.dtype), n_model_points, generator)
+            res = candidate_residuals(Rc, tc, model, scene, backend=residual_backend)
     w = pose_weights(res, temperature)
     R, t = _aggregate(Rc, tc, res, w)
     return PoseEstimate(R, t, kps, Rc, tc, res, w)

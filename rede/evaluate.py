@@ -355,7 +355,8 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
              targets: str | Path | None = None, frames=None, models: str | Path | None = None,
              doe_keypoints: bool = True, temperature: float | None = None,
              bank_sizes: tuple[int, ...] | None = None, residual_points: str | int | None = None,
-             refine: bool | None = None, refine_iterations: int | None = None,
+             distance_field: int | None = -1, refine: bool | None = None,
+             refine_iterations: int | None = None,
              icp: bool = False, icp_iterations: int | None = None, multi_start: bool = False,
              multi_start_options: dict | None = None,
              max_samples: int | None = None, batch_size: int = 16, num_workers: int = 0,
@@ -370,7 +371,8 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
     :meth:`rede.api.PoseEstimator.from_checkpoint` (default: refine when the checkpoint has
     a refiner, no ICP); ``bank_sizes``, ``residual_points``: the DOE bank's subset sizes and
     how many scene / model points score its candidates (an int, or ``"all"``), over the
-    :class:`rede.api.EstimatorSettings` defaults; ``multi_start``: finish with multi-start
+    :class:`rede.api.EstimatorSettings` defaults; ``distance_field``: the residuals' grid
+    resolution (None: exact k-d-tree queries; -1: the default); ``multi_start``: finish with multi-start
     ICP and pose verification instead (:mod:`rede.multistart`), with
     ``multi_start_options`` (MultiStartConfig fields) over its defaults.
 
@@ -398,6 +400,8 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
         settings["bank_sizes"] = tuple(bank_sizes)
     if residual_points is not None:
         settings.update(residual_point_settings(residual_points))
+    if distance_field != -1:
+        settings["distance_field"] = distance_field
     pe = PoseEstimator.from_checkpoint(ckpt, device=device, method=estimator, refine=refine,
                                        refine_iterations=refine_iterations, icp=icp,
                                        icp_iterations=icp_iterations,
@@ -539,6 +543,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--residual-points", metavar="N|all",
                    help="scene points (and twice as many model points) that score the DOE "
                         "candidates, or 'all' (default: rede.api.EstimatorSettings)")
+    p.add_argument("--distance-field", type=int, metavar="N",
+                   help="DOE residuals on all model points from a distance field of N grid "
+                        "nodes per axis; 0: exact k-d-tree queries (default: "
+                        "rede.api.EstimatorSettings)")
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
                    help="apply the checkpoint's iterative refiner (default: when it has one)")
     p.add_argument("--refine-iterations", type=int,
@@ -610,7 +618,9 @@ def run(args) -> int:
                       args.mask or "gt", data_format=args.data_format, targets=args.targets,
                       frames=args.frames, models=args.models, doe_keypoints=args.doe_keypoints,
                       temperature=args.temperature, bank_sizes=args.bank_sizes,
-                      residual_points=args.residual_points, refine=args.refine,
+                      residual_points=args.residual_points,
+                      distance_field=(-1 if args.distance_field is None
+                                      else args.distance_field or None), refine=args.refine,
                       refine_iterations=args.refine_iterations, icp=args.icp,
                       icp_iterations=args.icp_iterations, multi_start=args.multi_start,
                       multi_start_options=multi_start_options(args),
