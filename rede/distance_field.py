@@ -101,13 +101,12 @@ class FieldTable:
     def field(self, index: int) -> DistanceField:
         """The field of object head ``index`` (built now if it is not yet)."""
         if index not in self._fields:
-            self._fields[index] = build_distance_field(self.points[index], self.resolution,
-                                                       self.margin)
+            f = build_distance_field(self.points[index], self.resolution, self.margin)
+            dev = self.points.device            # kept where the clouds are (a GPU: once)
+            self._fields[index] = DistanceField(f.grid.to(dev), f.lo.to(dev), f.hi.to(dev))
         return self._fields[index]
 
     def __call__(self, index: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         fields = [self.field(int(i)) for i in torch.as_tensor(index).reshape(-1).tolist()]
-        dev = self.points.device
-        return (torch.stack([f.grid for f in fields]).to(dev),
-                torch.stack([f.lo for f in fields]).to(dev),
-                torch.stack([f.hi for f in fields]).to(dev))
+        return (torch.stack([f.grid for f in fields]), torch.stack([f.lo for f in fields]),
+                torch.stack([f.hi for f in fields]))
