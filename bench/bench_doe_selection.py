@@ -263,11 +263,11 @@ def main(argv: list[str] | None = None) -> int:
 
     from rede.api import PoseEstimator
     from rede.data import BOPFrameSource, PoseDataset
-    from rede.evaluate import evenly_spaced
+    from rede.evaluate import distance_field_settings, evenly_spaced
     from rede.train import SceneSubset, split_scenes
 
-    fields = {} if args.distance_field is None else {"distance_field": args.distance_field or None}
-    pe = PoseEstimator.from_checkpoint(args.ckpt, refine=False, **fields)
+    pe = PoseEstimator.from_checkpoint(args.ckpt, refine=False,
+                                       **distance_field_settings(args.distance_field))
     cfg = dataclasses.replace(pe.data_cfg, mask_source=args.mask, augment=False)
     source = BOPFrameSource(args.data, args.split, cfg.min_visib_fract, cfg.min_valid_points,
                             pe.obj_ids)
@@ -280,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     indices = evenly_spaced(len(dataset), args.max_samples)
     batches = network_outputs(pe, dataset, indices, args.batch_size)
     n = sum(len(b["obj_id"]) for b in batches)
-    res = pe.settings.distance_field
+    res = pe.distance_field
     res = "k-d tree" if res is None else f"distance field {res}^3"
     print(f"{args.ckpt}: {n} samples of {where}, {args.mask} masks, network alone "
           f"(no refiner, no ICP); residuals on all model points: {res}")

@@ -65,6 +65,7 @@ def _with_refiner(est, args):
 def _estimator(args):
     from rede.api import EstimatorSettings, PoseEstimator
     from rede.data import DataConfig
+    from rede.evaluate import distance_field_settings
     from rede.keypoints import ObjectInfo, ObjectTable, model_keypoints
     from rede.network import NetworkConfig, REDENet
 
@@ -77,8 +78,7 @@ def _estimator(args):
     if args.n_residual_model_points is not None:
         overrides["n_model_points"] = None if args.n_residual_model_points <= 0 \
             else args.n_residual_model_points
-    if args.distance_field is not None:
-        overrides["distance_field"] = args.distance_field or None
+    overrides.update(distance_field_settings(args.distance_field))
     if args.ckpt:
         return PoseEstimator.from_checkpoint(args.ckpt, device=args.device, **overrides)
     rng = np.random.default_rng(0)
@@ -156,8 +156,8 @@ def main(argv: list[str] | None = None) -> int:
                                                    np.random.default_rng(0)), device,
                            args.repeats)
     M = est.model_points(torch.tensor(est.obj_ids[:1])).shape[1]
-    res = est.residual_field(est.head_index(torch.tensor(est.obj_ids[:1])))
-    res = "k-d tree" if res is None else f"distance field {s.distance_field}^3"
+    res = est.distance_field
+    res = "k-d tree" if res is None else f"distance field {res}^3"
     print(f"device {device}, {torch.get_num_threads()} threads, preset "
           f"{est.model.cfg.preset}, N={cfg.num_points} points, {cfg.crop_size} px crops, "
           f"M={M} model points, method {s.method}, bank sizes {est.bank_sizes}, residual "

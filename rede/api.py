@@ -510,18 +510,27 @@ class PoseEstimator:
                  min_distance=s.icp_min_distance, trim=s.icp_trim),
             None if self._dense is None else self._dense[idx[rows]], verify_scene)
 
+    @property
+    def distance_field(self) -> int | None:
+        """The grid resolution the DOE residuals are read at, or None where the settings
+        score by k-d-tree queries (``distance_field`` None, a model-point subset, or no
+        DOE)."""
+        s = self.settings
+        if s.n_model_points is not None or s.method != "doe":
+            return None
+        return s.distance_field
+
     def residual_field(self, index: Tensor) -> tuple[Tensor, Tensor, Tensor] | None:
         """Head indices (B,) -> the distance fields of their model clouds for the DOE
         residuals (:class:`rede.distance_field.FieldTable`, built per object on first use),
-        or None where the settings score by k-d-tree queries (``distance_field`` None, a
-        model-point subset, or no DOE)."""
-        s = self.settings
-        if s.distance_field is None or s.n_model_points is not None or s.method != "doe":
+        or None where :attr:`distance_field` is None."""
+        res = self.distance_field
+        if res is None:
             return None
-        if self._fields is None or self._fields.resolution != s.distance_field:
+        if self._fields is None or self._fields.resolution != res:
             from rede.distance_field import FieldTable
 
-            self._fields = FieldTable(self._mp, s.distance_field)
+            self._fields = FieldTable(self._mp, res)
         return self._fields(index)
 
     def model_points(self, obj_id: Tensor) -> Tensor:

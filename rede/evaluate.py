@@ -350,12 +350,19 @@ def residual_point_settings(value: str | int) -> dict:
     return {"n_residual_points": n, "n_model_points": 2 * n}
 
 
+def distance_field_settings(value: int | None) -> dict:
+    """``--distance-field``: None (the default) or N -> the EstimatorSettings override:
+    ``{}``, ``{"distance_field": N}``, or for 0 ``{"distance_field": None}`` (exact
+    k-d-tree queries)."""
+    return {} if value is None else {"distance_field": int(value) or None}
+
+
 def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
              estimator: str = "doe", mask: str = "gt", *, data_format: str = "bop",
              targets: str | Path | None = None, frames=None, models: str | Path | None = None,
              doe_keypoints: bool = True, temperature: float | None = None,
              bank_sizes: tuple[int, ...] | None = None, residual_points: str | int | None = None,
-             distance_field: int | None = -1, refine: bool | None = None,
+             distance_field: int | None = None, refine: bool | None = None,
              refine_iterations: int | None = None,
              icp: bool = False, icp_iterations: int | None = None, multi_start: bool = False,
              multi_start_options: dict | None = None,
@@ -372,7 +379,8 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
     a refiner, no ICP); ``bank_sizes``, ``residual_points``: the DOE bank's subset sizes and
     how many scene / model points score its candidates (an int, or ``"all"``), over the
     :class:`rede.api.EstimatorSettings` defaults; ``distance_field``: the residuals' grid
-    resolution (None: exact k-d-tree queries; -1: the default); ``multi_start``: finish with multi-start
+    resolution (0: exact k-d-tree queries; None: the default; :func:`distance_field_settings`);
+    ``multi_start``: finish with multi-start
     ICP and pose verification instead (:mod:`rede.multistart`), with
     ``multi_start_options`` (MultiStartConfig fields) over its defaults.
 
@@ -400,8 +408,7 @@ def evaluate(ckpt: str | Path, data_root: str | Path, split: str | None = None,
         settings["bank_sizes"] = tuple(bank_sizes)
     if residual_points is not None:
         settings.update(residual_point_settings(residual_points))
-    if distance_field != -1:
-        settings["distance_field"] = distance_field
+    settings.update(distance_field_settings(distance_field))
     pe = PoseEstimator.from_checkpoint(ckpt, device=device, method=estimator, refine=refine,
                                        refine_iterations=refine_iterations, icp=icp,
                                        icp_iterations=icp_iterations,
@@ -619,8 +626,7 @@ def run(args) -> int:
                       frames=args.frames, models=args.models, doe_keypoints=args.doe_keypoints,
                       temperature=args.temperature, bank_sizes=args.bank_sizes,
                       residual_points=args.residual_points,
-                      distance_field=(-1 if args.distance_field is None
-                                      else args.distance_field or None), refine=args.refine,
+                      distance_field=args.distance_field, refine=args.refine,
                       refine_iterations=args.refine_iterations, icp=args.icp,
                       icp_iterations=args.icp_iterations, multi_start=args.multi_start,
                       multi_start_options=multi_start_options(args),

@@ -723,15 +723,16 @@ def _open_run(cfg: TrainConfig, data_root, split: str, out_dir: Path, progress: 
         model.load_state_dict(state["model"])
     elif cfg.init_from is not None:
         _init_weights(model, cfg.init_from, objects)
+    start_epoch = int(state["epoch"]) if state is not None else 0
     net = dist.wrap(model, cfg.sync_batchnorm,     # model itself in one process
                     find_unused_parameters=not every_step_trains_every_parameter(
-                        cfg, int(state["epoch"]) if state is not None else 0))
+                        cfg, start_epoch))
     model = unwrap(net)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    start_epoch, step, history = 0, 0, []
+    step, history = 0, []
     if state is not None:
         optimizer.load_state_dict(state["optimizer"])
-        start_epoch, step, history = int(state["epoch"]), int(state["step"]), state["history"]
+        step, history = int(state["step"]), state["history"]
         if scaler is not None and "grad_scaler" in (state.get("extra") or {}):
             scaler.load_state_dict(state["extra"]["grad_scaler"])
     val_hist = [h["val_add_s_auc"] for h in history if h.get("val_add_s_auc") is not None]

@@ -97,7 +97,35 @@ def test_doe_through_the_field_scores_and_picks_like_the_exact_residuals():
 
 
 def test_settings_check_the_field_resolution():
+    from rede.evaluate import distance_field_settings
+
     assert EstimatorSettings().distance_field == 64
     assert EstimatorSettings(distance_field=None).distance_field is None
     with pytest.raises(ConfigError, match="distance_field"):
         EstimatorSettings(distance_field=1)
+    # --distance-field: unset keeps the default, 0 is the k-d tree, N a resolution
+    assert distance_field_settings(None) == {}
+    assert distance_field_settings(0) == {"distance_field": None}
+    assert distance_field_settings(48) == {"distance_field": 48}
+
+
+def test_estimator_reads_the_field_only_where_it_scores_on_all_model_points(tmp_path):
+    """PoseEstimator.distance_field: the resolution in use, None for a model-point subset,
+    another solver or the k-d tree; residual_field builds the fields only then."""
+    import dataclasses
+
+    from rede.api import PoseEstimator
+    from tests.fixtures import rede as fixtures_rede
+
+    root = fixtures_rede.build(tmp_path / "bop")
+    pe = PoseEstimator.from_checkpoint(
+        fixtures_rede.untrained_checkpoint(root, tmp_path / "m.pt"))
+    idx = torch.tensor([0, 0])
+    assert pe.distance_field == 64
+    grid, lo, hi = pe.residual_field(idx)
+    assert grid.shape == (2, 64, 64, 64)
+    for other in (dict(n_model_points=64), dict(method="svd"), dict(distance_field=None)):
+        pe.settings = dataclasses.replace(pe.settings, **other)
+        assert pe.distance_field is None and pe.residual_field(idx) is None, other
+        pe.settings = dataclasses.replace(pe.settings, n_model_points=None, method="doe",
+                                          distance_field=64)
