@@ -18,6 +18,10 @@ The network runs once over the samples; then the pose is solved from its keypoin
   correlation of the points within 1 cm, as :mod:`rede.multistart` verifies hypotheses);
 - the default path at other softmax temperatures of the candidate weights (``--temperatures``,
   metres; the default: ``rede.doe.INFERENCE_TEMPERATURE``);
+- the default path with each candidate's residual plus ``mu`` times its keypoint
+  disagreement, the mean distance from the K predicted keypoints to the model keypoints under
+  the candidate pose (``--keypoint-weights mu ...``): the network's own evidence, the votes
+  that the candidate's subset left out, beside the geometry's;
 - the **oracle pick**: the candidate of the bank (minimal fits + the all-K fit) with the
   smallest ADD(-S) error, an upper bound on what any scoring of this bank can reach.
 
@@ -165,7 +169,16 @@ def scoring(pe, spec: str):
     return solve
 
 
-def solvers(pe, drops, seed: int, scorings=(), temperatures=()):
+def keypoint_disagreement(R: torch.Tensor, t: torch.Tensor, model_kps: torch.Tensor,
+                          kps: torch.Tensor) -> torch.Tensor:
+    """Mean distance from the predicted keypoints to the model keypoints under each
+    candidate pose: R (B, C, 3, 3), t (B, C, 3), model_kps (B, K, 3), kps (B, K, 3) -> (B, C)
+    metres."""
+    moved = torch.einsum("bcij,bkj->bcki", R, model_kps.to(R.dtype)) + t.unsqueeze(-2)
+    return (moved - kps.to(R.dtype).unsqueeze(1)).norm(dim=-1).mean(-1)
+
+
+def solvers(pe, drops, seed: int, scorings=(), temperatures=(), keypoint_weights=()):
     """{name: solve(batch) -> (R, t)} of the compared pose solvers."""
     from rede import metrics
     from rede.doe import (
@@ -226,6 +239,22 @@ def solvers(pe, drops, seed: int, scorings=(), temperatures=()):
     for temp in temperatures:
         out[f"DOE, default path, temperature {temp * 1000:g} mm"] = doe(
             s.bank(K), s.n_residual_points, s.n_model_points, temp)
+    def with_keypoints(mu):
+        from rede.doe import _aggregate, candidate_field_residuals, pose_weights
+
+        def solve(b):
+            kps = kps_of(b)
+            Rc, tc = solver_bank(b["model_kps"], kps, s.bank(K))
+            field = pe.residual_field(pe.head_index(b["obj_id"]))
+            if field is None or s.n_residual_points is not None:
+                raise SystemExit("--keypoint-weights: needs the default path on distance fields")
+            res = candidate_field_residuals(Rc, tc, b["points"].to(Rc.dtype), field)
+            res = res + mu * keypoint_disagreement(Rc, tc, b["model_kps"], kps)
+            return _aggregate(Rc, tc, res, pose_weights(res, s.temperature))
+        return solve
+
+    for mu in keypoint_weights:
+        out[f"DOE, default path, + {mu:g} x keypoint disagreement"] = with_keypoints(mu)
     out["oracle pick among the minimal fits + all-K fit"] = oracle
     return out
 
@@ -250,6 +279,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--temperatures", type=float, nargs="*", default=[], metavar="T",
                    help="the default path at these softmax temperatures of the candidate "
                         "weights, metres (the default path's own: rede.doe.INFERENCE_TEMPERATURE)")
+    p.add_argument("--keypoint-weights", type=float, nargs="*", default=[], metavar="MU",
+                   help="the default path scored by residual + MU x the candidate's keypoint "
+                        "disagreement (metres per metre)")
     p.add_argument("--distance-field", type=int, default=None, metavar="N",
                    help="the rows on all model points read the residuals from distance fields "
                         "of N nodes per axis; 0: k-d-tree queries (default: "
@@ -286,8 +318,8 @@ def main(argv: list[str] | None = None) -> int:
           f"(no refiner, no ICP); residuals on all model points: {res}")
     print(f"{'pose solver':52s} {'ADD-S AUC':>9s} {'ADD(-S) AUC':>11s} {'<0.1d':>6s} "
           f"{'rot med':>7s} {'ms/obj':>6s}")
-    for name, solve in solvers(pe, args.drop, args.seed, args.scoring,
-                               args.temperatures).items():
+    for name, solve in solvers(pe, args.drop, args.seed, args.scoring, args.temperatures,
+                               args.keypoint_weights).items():
         r = score(pe, batches, solve)
         print(f"{name:52s} {r['adds_auc']:9.2f} {r['add_s_auc']:11.2f} "
               f"{r['add_s_below_01d']:6.2f} {r['rot_median_deg']:7.1f} {r['ms_per_object']:6.1f}",
