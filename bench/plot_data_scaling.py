@@ -2,11 +2,13 @@
 
 Reads ``doe_validation.txt`` (the output of ``bench/bench_doe_selection.py --max-samples 1000
 --drop`` on the 1000 validation samples) of the runs in ``checkpoints/ycb_light/`` that ended
-a schedule on 1, 2, ... 6 training splits, and plots their validation ADD(-S) AUC (one SVD,
+a schedule on 1, 2, ... 7 training splits, and plots their validation ADD(-S) AUC (one SVD,
 the paper's minimal DOE bank, the oracle pick of the bank) and rotation median against the
 number of splits (52-59k object samples each; docs/learning.md, "Six times the training
-scenes").  Each point is also one more 14-epoch schedule, from the point before it (the first:
-the fourth schedule on the first split), so data and training length grow together.
+scenes" and "Seven times the training scenes").  Each point is also one more schedule, from
+the point before it (the first: the fourth schedule on the first split; 14 epochs from 3e-4
+each, the seventh 10 epochs from 2e-4, not shipped), so data and training length grow
+together.
 
     python bench/plot_data_scaling.py [--out docs/figures/data_scaling.png]
 """
@@ -20,7 +22,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 # the run that ended the last schedule on N training splits (the fourth schedule: 1 split)
 RUNS = {1: "longer_3_run", 2: "train2_run", 3: "train3_run", 4: "train4_run",
-        5: "train5_run", 6: "train6_run"}
+        5: "train5_run", 6: "train6_run", 7: "train7_run"}
 ROWS = {"one SVD": "one SVD", "DOE, minimal bank": "DOE, minimal bank",
         "oracle pick": "oracle pick"}
 
