@@ -142,6 +142,8 @@ def scoring(pe, spec: str):
         return surfaces[obj_id]
 
     def solve(b):
+        if b["offsets"].ndim == 5:
+            raise SystemExit("--scoring: not for an ensemble checkpoint")
         kps = aggregate_keypoints(b["points"], b["offsets"], b["conf"],
                                   weighted=pe.settings.doe_keypoints)
         Rc, tc = solver_bank(b["model_kps"], kps)
@@ -193,9 +195,10 @@ def solvers(pe, drops, seed: int, scorings=(), temperatures=(), keypoint_weights
     s = pe.settings
     g = torch.Generator().manual_seed(seed)
 
-    def kps_of(b):
-        return aggregate_keypoints(b["points"], b["offsets"], b["conf"],
-                                   weighted=s.doe_keypoints)
+    def kps_of(b):          # an ensemble's (E, B, K, 3): the members' mean, as estimate_pose
+        kps = aggregate_keypoints(b["points"], b["offsets"], b["conf"],
+                                  weighted=s.doe_keypoints)
+        return kps.mean(0) if kps.ndim == 4 else kps
 
     def svd(b):
         return kabsch(b["model_kps"], kps_of(b))
@@ -243,6 +246,8 @@ def solvers(pe, drops, seed: int, scorings=(), temperatures=(), keypoint_weights
         from rede.doe import _aggregate, candidate_field_residuals, pose_weights
 
         def solve(b):
+            if b["offsets"].ndim == 5:
+                raise SystemExit("--keypoint-weights: not for an ensemble checkpoint")
             kps = kps_of(b)
             Rc, tc = solver_bank(b["model_kps"], kps, s.bank(K))
             field = pe.residual_field(pe.head_index(b["obj_id"]))

@@ -69,7 +69,7 @@ from rede.doe import (
     inference_bank,
 )
 from rede.keypoints import ObjectTable
-from rede.network import NetworkConfig, REDENet
+from rede.network import NetworkConfig, REDEEnsemble, REDENet
 
 #: Residual (metres) at which the score is 1/e (see the module docstring).
 SCORE_SCALE = 0.005
@@ -159,7 +159,7 @@ class EstimatorSettings:
 
 
 # --------------------------------------------------------------------------- the one code path
-def predict_pose(model: REDENet, rgb: Tensor, points: Tensor, choose: Tensor, obj_index: Tensor,
+def predict_pose(model: REDENet | REDEEnsemble, rgb: Tensor, points: Tensor, choose: Tensor, obj_index: Tensor,
                  model_kps: Tensor | None, model_points: Tensor | None,
                  settings: EstimatorSettings, generator: torch.Generator | None = None,
                  residual_field: tuple[Tensor, Tensor, Tensor] | None = None
@@ -231,8 +231,8 @@ class Inference:
 class PoseEstimator:
     """A trained REDE network with its object table, preprocessing and solver settings.
 
-    ``model`` a :class:`REDENet` whose heads follow ``objects`` (head ``i`` = the i-th
-    smallest obj_id); ``data_cfg`` the preprocessing it was trained with (crop size, number
+    ``model`` a :class:`REDENet` (or a :class:`REDEEnsemble` of them, whose DOE bank pools
+    the members' fits) whose heads follow ``objects`` (head ``i`` = the i-th smallest obj_id); ``data_cfg`` the preprocessing it was trained with (crop size, number
     of points...); ``min_valid_points`` overrides ``data_cfg.min_valid_points`` (at least 3);
     ``refiner`` an optional :class:`rede.refiner.PoseRefiner` with the same object heads and
     the network's embedding width (applied when ``settings.refine`` is True or None).
@@ -310,6 +310,12 @@ class PoseEstimator:
             objects = object_table_from_dict(state["objects"])
             model = REDENet(net_cfg)
             model.load_state_dict(state["model"])
+            if state.get("ensemble"):              # rede.checkpoint.ensemble_copy
+                members = [model]
+                for weights in state["ensemble"]:
+                    members.append(REDENet(net_cfg))
+                    members[-1].load_state_dict(weights)
+                model = REDEEnsemble(members)
         except (ConfigError, KeyError, TypeError, RuntimeError, ValueError) as e:
             raise CheckpointError(f"checkpoint {path} does not match this code: "
                                   f"{str(e).splitlines()[0]}") from None

@@ -178,6 +178,31 @@ def inference_copy(src: str | Path, dst: str | Path) -> Path:
     return _write_state(state, Path(dst))
 
 
+def ensemble_copy(srcs: list[str | Path], dst: str | Path) -> Path:
+    """Write ``dst``: an inference copy (:func:`inference_copy`) of ``srcs[0]`` that also
+    carries the weights of ``srcs[1:]`` under ``"ensemble"`` (a list of state dicts), so
+    that :meth:`rede.api.PoseEstimator.from_checkpoint` runs them as one
+    :class:`rede.network.REDEEnsemble`.  All must share the network configuration and the
+    object table (:class:`CheckpointError` naming the one that does not).  Returns ``dst``."""
+    if len(srcs) < 2:
+        raise CheckpointError(f"an ensemble wants at least 2 checkpoints, got {len(srcs)}")
+    states = [load_checkpoint(p) for p in srcs]
+    first = states[0]
+    for p, st in zip(srcs[1:], states[1:]):
+        if st["network"] != first["network"]:
+            raise CheckpointError(f"{p}: its network configuration differs from {srcs[0]}'s")
+        if sorted(st["objects"]) != sorted(first["objects"]):
+            raise CheckpointError(f"{p}: its object table differs from {srcs[0]}'s")
+        if st.get("ensemble"):
+            raise CheckpointError(f"{p} is an ensemble already; give its members instead")
+    state = dict(first)
+    state["optimizer"] = None
+    state["extra"] = {k: v for k, v in dict(state.get("extra") or {}).items()
+                      if k != "grad_scaler"}
+    state["ensemble"] = [st["model"] for st in states[1:]]
+    return _write_state(state, Path(dst))
+
+
 def has_refiner(state: Mapping) -> bool:
     """Whether a loaded checkpoint holds a refiner (see the module docstring)."""
     return state.get("refiner") is not None

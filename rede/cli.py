@@ -21,6 +21,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("rede.train", "train the REDE estimator on a BOP split"),
     "train-refiner": ("rede.train_refiner", "train the iterative pose refiner on a trained, "
                                             "frozen estimator (writes refined.pt)"),
+    "ensemble": ("rede.ensemble", "pack trained checkpoints into one ensemble checkpoint whose "
+                                  "DOE bank pools the members' fits"),
     "eval": ("rede.evaluate", "evaluate a checkpoint on a BOP split or YCB-Video (tables and plots)"),
     "grasp": ("sim.grasp.runner", "clutter-removal episodes: pick success with a pose source"),
     "curves": ("rede.curves", "training runs' per-epoch figures side by side (markdown) and "

@@ -134,7 +134,9 @@ def aggregate_keypoints(points: Tensor, offsets: Tensor, conf: Tensor | None = N
                         weighted: bool = True) -> Tensor:
     """Keypoints from per-point votes.
 
-    points (B, N, 3), offsets (B, N, K, 3), conf (B, N, K) -> keypoints (B, K, 3).
+    points (B, N, 3), offsets (B, N, K, 3), conf (B, N, K) -> keypoints (B, K, 3); with
+    leading dimensions on offsets and conf (an ensemble's (E, B, N, K, 3), (E, B, N, K)) the
+    keypoints carry them too: (E, B, K, 3).
 
     ``weighted``: ``sum_n conf * (point + offset) / sum_n conf`` (the network already
     normalises conf over the points; dividing again is for safety; a keypoint whose
@@ -381,6 +383,12 @@ def estimate_pose(points: Tensor, offsets: Tensor, conf: Tensor, model_kps: Tens
     points (B, N, 3) the object's scene points, offsets (B, N, K, 3), conf (B, N, K),
     model_kps (B, K, 3) and model_points (B, M, 3) in the model frame -> :class:`PoseEstimate`.
 
+    An ensemble of E networks passes offsets (E, B, N, K, 3) and conf (E, B, N, K): each
+    member's keypoints are aggregated on their own, and the DOE bank holds every member's
+    fits (E times the candidates, scored on the same scene points), so the residual picks
+    among the members' hypotheses as among one network's; ``keypoints`` and the ``"svd"`` /
+    ``"ransac"`` methods use the members' mean keypoints.
+
     - ``doe_keypoints``: confidence-weighted keypoints (False: plain mean of the votes).
     - ``method``: ``"doe"`` solver bank + residual-weighted aggregation (``temperature`` in
       metres, :func:`pose_weights`); ``"svd"`` one Kabsch over all K keypoints;
@@ -407,10 +415,15 @@ def estimate_pose(points: Tensor, offsets: Tensor, conf: Tensor, model_kps: Tens
         raise PoseEstimationError(f"unknown pose method {method!r}; choose one of {METHODS}")
     if method == "doe" and not doe_pose:
         method = "svd"
-    if points.ndim != 3 or offsets.ndim != 4 or offsets.shape[:2] != points.shape[:2]:
-        raise ValueError(f"estimate_pose wants points (B, N, 3) and offsets (B, N, K, 3), "
-                         f"got {tuple(points.shape)} and {tuple(offsets.shape)}")
-    kps = aggregate_keypoints(points, offsets, conf, weighted=doe_keypoints)
+    if points.ndim != 3 or offsets.ndim not in (4, 5) \
+            or offsets.shape[-4:-2] != points.shape[:2]:
+        raise ValueError(f"estimate_pose wants points (B, N, 3) and offsets (B, N, K, 3) or "
+                         f"(E, B, N, K, 3), got {tuple(points.shape)} and "
+                         f"{tuple(offsets.shape)}")
+    members = aggregate_keypoints(points, offsets, conf, weighted=doe_keypoints)
+    if members.ndim == 3:                                  # one network: (B, K, 3)
+        members = members.unsqueeze(0)
+    kps = members.mean(0)                                  # (B, K, 3)
     model_kps = model_kps.to(kps.dtype)
     if method == "svd":
         R, t = kabsch(model_kps, kps)
@@ -422,7 +435,9 @@ def estimate_pose(points: Tensor, offsets: Tensor, conf: Tensor, model_kps: Tens
     if residual_field is not None and n_model_points is not None:
         raise ValueError("estimate_pose: a residual_field scores on all model points; "
                          "n_model_points must be None")
-    Rc, tc = solver_bank(model_kps, kps, bank_sizes)
+    banks = [solver_bank(model_kps, m, bank_sizes) for m in members]
+    Rc, tc = (banks[0] if len(banks) == 1 else
+              (torch.cat([b[0] for b in banks], 1), torch.cat([b[1] for b in banks], 1)))
     scene = random_subset(points, n_residual_points, generator)
     with torch.set_grad_enabled(residual_grad and torch.is_grad_enabled()):
         if residual_field is not None:

@@ -394,6 +394,38 @@ class REDENet(nn.Module):
         return {"offsets": offsets, "conf": conf, "embedding": emb, "center": center}
 
 
+class REDEEnsemble(nn.Module):
+    """Several :class:`REDENet` of one configuration, run side by side on the same inputs.
+
+    Their votes are stacked, not averaged: :func:`rede.doe.estimate_pose` solves every
+    member's keypoints with the DOE bank and lets the residual pick among all members'
+    fits, which gains more than averaging their keypoints (docs/learning.md, "Two networks'
+    banks pooled").  ``cfg`` is the members' shared :class:`NetworkConfig`.
+    """
+
+    def __init__(self, members: list[REDENet]):
+        super().__init__()
+        if len(members) < 2:
+            raise ValueError(f"REDEEnsemble wants at least 2 members, got {len(members)}")
+        cfg = members[0].cfg
+        if any(m.cfg != cfg for m in members[1:]):
+            raise ValueError("REDEEnsemble: the members' network configurations differ")
+        self.cfg = cfg
+        self.members = nn.ModuleList(members)
+
+    def embed(self, rgb: Tensor, choose: Tensor) -> Tensor:
+        """The first member's colour embedding (B, N, E) (the refiner's input)."""
+        return self.members[0].embed(rgb, choose)
+
+    def forward(self, rgb: Tensor, points: Tensor, choose: Tensor, obj_index: Tensor) -> dict:
+        """As :meth:`REDENet.forward`, with the members stacked first: ``offsets`` (E, B, N,
+        K, 3), ``conf`` (E, B, N, K); ``embedding`` and ``center`` are the first member's."""
+        outs = [m(rgb, points, choose, obj_index) for m in self.members]
+        return {"offsets": torch.stack([o["offsets"] for o in outs]),
+                "conf": torch.stack([o["conf"] for o in outs]),
+                "embedding": outs[0]["embedding"], "center": outs[0]["center"]}
+
+
 def _check_image(rgb: Tensor, choose: Tensor) -> None:
     if rgb.ndim != 4 or rgb.shape[1] != 3 or choose.ndim != 2 or rgb.shape[0] != choose.shape[0]:
         raise ValueError(f"REDENet: want rgb (B, 3, H, W) and choose (B, N), got "
