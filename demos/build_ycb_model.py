@@ -5,16 +5,18 @@
 Stages (each resumes where an interrupted run stopped; all settings in configs/ycb_sim/):
 1. ``rede datagen`` the training split (seed 1000), a held-out test split of heavy clutter
    (6-10 objects per scene, seed 3000) and the further training splits that the fine-tunes
-   use (:data:`FINETUNES`; ``train2`` ... ``train6``, seeds 4000, 5000, 6000, 7000 and 8000);
+   use (:data:`FINETUNES`; ``train2`` ... ``train7``, seeds 4000, 5000, ..., 9000);
 2. ``rede train`` the light estimator (:data:`RUN`: configs/ycb_sim/train_confidence.yaml,
    one torch thread), resuming the run committed in ``checkpoints/ycb_light/confstart_run/``
    when there is one, then the fine-tunes of :data:`FINETUNES` (each ``--init-from`` the
    last.pt of the stage before);
 3. ``rede train-refiner`` the iterative refiner on the estimator's poses (``--skip-refiner``:
    the estimator alone, as shipped);
-4. ``rede eval`` and ``rede eval --ablation`` on the test split; the checkpoint (the last
-   stage's final epoch, without its optimiser state), its configs and the report (JSON and
-   plots) are copied to ``checkpoints/ycb_light/``.
+4. ``rede eval`` and ``rede eval --ablation`` on the test split; the checkpoint (with
+   ``--skip-refiner``, as shipped: the final epochs of the :data:`ENSEMBLE` stages packed
+   into one ensemble checkpoint; else the last stage's final epoch with its refiner; without
+   optimiser state), its configs and the report (JSON and plots) are copied to
+   ``checkpoints/ycb_light/``.
 
 Training runs in this process on one thread; on a multi-core machine the same stages run
 faster under ``torchrun --standalone --nproc_per_node=2 -m rede.cli train ...`` with the
@@ -46,7 +48,12 @@ FINETUNES: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("ycb_sim_train5", "train_longer.yaml", ("train2", "train3", "train4", "train5")),  # a ninth
     ("ycb_sim_train6", "train_longer.yaml",
      ("train2", "train3", "train4", "train5", "train6")),  # a tenth, + train6
+    ("ycb_sim_train7", "train_restart.yaml",
+     ("train2", "train3", "train4", "train5", "train6", "train7")),  # an eleventh, + train7
 )
+#: The fine-tunes whose final epochs ship together as one ensemble (their DOE banks pooled,
+#: :func:`rede.checkpoint.ensemble_copy`; docs/learning.md, "Two networks' banks pooled").
+ENSEMBLE: tuple[str, ...] = ("ycb_sim_train6", "ycb_sim_train7")
 
 
 def rede(*args) -> None:
@@ -82,7 +89,7 @@ def seed_run(run: Path, committed: Path, config: Path) -> None:
 
 
 def main(argv=None) -> int:
-    from rede.checkpoint import inference_copy
+    from rede.checkpoint import ensemble_copy, inference_copy
     from rede.core.logs import configure_logging
     configure_logging()
     p = argparse.ArgumentParser(description=__doc__,
@@ -128,7 +135,11 @@ def main(argv=None) -> int:
         rede("train-refiner", *ref_args, *(["--resume"] if (ref_run / "last.pt").is_file() else []))
         ckpt = ref_run / "refined.pt"
     a.ship.mkdir(parents=True, exist_ok=True)
-    shipped = inference_copy(ckpt, a.ship / "model.pt")
+    if ENSEMBLE and a.skip_refiner:       # the estimator alone, as shipped: the ensemble
+        shipped = ensemble_copy([a.runs / name / "last.pt" for name in ENSEMBLE],
+                                a.ship / "model.pt")
+    else:
+        shipped = inference_copy(ckpt, a.ship / "model.pt")
     for cfg in CONFIGS.glob("*.yaml"):
         shutil.copyfile(cfg, a.ship / cfg.name)
     report = a.ship / "report"

@@ -53,6 +53,8 @@ def test_the_rebuild_runs_the_recipe_with_the_confidence_and_pose_losses():
         for split in splits:                   # a further training split, generated first
             assert (CONFIGS / "ycb_sim" / f"datagen_{split}.yaml").is_file(), split
             assert split not in ("train", "test")
+    names = [name for name, _, _ in script.FINETUNES]
+    assert len(script.ENSEMBLE) != 1 and set(script.ENSEMBLE) <= set(names)
 
 
 def test_the_ycb_splits_are_generated_from_distinct_seeds():
