@@ -797,6 +797,9 @@ def _init_weights(model, path, objects) -> None:
     if theirs != sorted(int(i) for i in objects.obj_ids):
         raise UserError(f"--init-from {path}: its objects {theirs} differ from this run's "
                         f"{[int(i) for i in objects.obj_ids]}")
+    if state.get("ensemble"):
+        logger.warning("--init-from %s is an ensemble of %d networks: starting from its first "
+                       "member", path, 1 + len(state["ensemble"]))
     try:
         model.load_state_dict(state["model"])
     except RuntimeError as e:

@@ -140,3 +140,18 @@ def test_ensemble_copy_rejects_what_cannot_be_pooled(ckpt, tmp_path):
     with pytest.raises(CheckpointError, match="ensemble already"):
         ensemble_copy([ckpt, packed], tmp_path / "x.pt")
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_init_from_an_ensemble_starts_from_its_first_member(ckpt, tmp_path, caplog):
+    from rede.checkpoint import object_table_from_dict
+    from rede.core.config import from_dict
+    from rede.train import _init_weights
+
+    packed = ensemble_copy([ckpt, _perturbed(ckpt, tmp_path / "other.pt")], tmp_path / "e.pt")
+    state = load_checkpoint(packed)
+    model = REDENet(from_dict(NetworkConfig, state["network"], "network"))
+    with caplog.at_level("WARNING", logger="rede.train"):
+        _init_weights(model, packed, object_table_from_dict(state["objects"]))
+    assert "first member" in caplog.text
+    for k, v in model.state_dict().items():
+        torch.testing.assert_close(v, state["model"][k])
