@@ -116,10 +116,9 @@ def scoring(pe, spec: str):
     from scipy.spatial import cKDTree
 
     from rede.doe import (
-        _aggregate,
         aggregate_keypoints,
+        aggregate_poses,
         candidate_point_distances,
-        pose_weights,
         solver_bank,
     )
     from rede.geometry import inverse_transform_points
@@ -167,7 +166,7 @@ def scoring(pe, spec: str):
                    "trunc": lambda: d.clamp(max=value).mean(-1),
                    "inlier": lambda: (d > value).float().mean(-1) * value}[kind]()
         res = res.to(Rc.dtype)
-        return _aggregate(Rc, tc, res, pose_weights(res, pe.settings.temperature))
+        return aggregate_poses(Rc, tc, res, pe.settings.temperature)
     return solve
 
 
@@ -243,19 +242,20 @@ def solvers(pe, drops, seed: int, scorings=(), temperatures=(), keypoint_weights
         out[f"DOE, default path, temperature {temp * 1000:g} mm"] = doe(
             s.bank(K), s.n_residual_points, s.n_model_points, temp)
     def with_keypoints(mu):
-        from rede.doe import _aggregate, candidate_field_residuals, pose_weights
+        from rede.doe import aggregate_poses
 
-        def solve(b):
-            if b["offsets"].ndim == 5:
-                raise SystemExit("--keypoint-weights: not for an ensemble checkpoint")
-            kps = kps_of(b)
-            Rc, tc = solver_bank(b["model_kps"], kps, s.bank(K))
+        def solve(b):           # the default path's bank and residuals, re-weighted
             field = pe.residual_field(pe.head_index(b["obj_id"]))
-            if field is None or s.n_residual_points is not None:
-                raise SystemExit("--keypoint-weights: needs the default path on distance fields")
-            res = candidate_field_residuals(Rc, tc, b["points"].to(Rc.dtype), field)
-            res = res + mu * keypoint_disagreement(Rc, tc, b["model_kps"], kps)
-            return _aggregate(Rc, tc, res, pose_weights(res, s.temperature))
+            est = estimate_pose(b["points"], b["offsets"], b["conf"], b["model_kps"],
+                                b["model_points"], temperature=s.temperature,
+                                doe_keypoints=s.doe_keypoints, bank_sizes=s.bank(K),
+                                n_residual_points=s.n_residual_points,
+                                n_model_points=s.n_model_points, residual_field=field,
+                                generator=g)
+            Rc, tc = est.candidates_R, est.candidates_t
+            res = est.residuals + mu * keypoint_disagreement(Rc, tc, b["model_kps"],
+                                                             est.keypoints)
+            return aggregate_poses(Rc, tc, res, s.temperature)
         return solve
 
     for mu in keypoint_weights:

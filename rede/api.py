@@ -159,7 +159,8 @@ class EstimatorSettings:
 
 
 # --------------------------------------------------------------------------- the one code path
-def predict_pose(model: REDENet | REDEEnsemble, rgb: Tensor, points: Tensor, choose: Tensor, obj_index: Tensor,
+def predict_pose(model: REDENet | REDEEnsemble, rgb: Tensor, points: Tensor, choose: Tensor,
+                 obj_index: Tensor,
                  model_kps: Tensor | None, model_points: Tensor | None,
                  settings: EstimatorSettings, generator: torch.Generator | None = None,
                  residual_field: tuple[Tensor, Tensor, Tensor] | None = None
@@ -232,8 +233,9 @@ class PoseEstimator:
     """A trained REDE network with its object table, preprocessing and solver settings.
 
     ``model`` a :class:`REDENet` (or a :class:`REDEEnsemble` of them, whose DOE bank pools
-    the members' fits) whose heads follow ``objects`` (head ``i`` = the i-th smallest obj_id); ``data_cfg`` the preprocessing it was trained with (crop size, number
-    of points...); ``min_valid_points`` overrides ``data_cfg.min_valid_points`` (at least 3);
+    the members' fits) whose heads follow ``objects`` (head ``i`` = the i-th smallest
+    obj_id); ``data_cfg`` the preprocessing it was trained with (crop size, number of
+    points...); ``min_valid_points`` overrides ``data_cfg.min_valid_points`` (at least 3);
     ``refiner`` an optional :class:`rede.refiner.PoseRefiner` with the same object heads and
     the network's embedding width (applied when ``settings.refine`` is True or None).
     """

@@ -171,11 +171,17 @@ def inference_copy(src: str | Path, dst: str | Path) -> Path:
     optimiser state and ``extra["grad_scaler"]``), so a run's ``last.pt`` ships at the size
     of its ``best.pt``.  Weights, object table, configs, epoch, step and history are kept;
     written atomically.  Returns ``dst``."""
-    state = load_checkpoint(src)
+    return _write_state(_without_resume_state(load_checkpoint(src)), Path(dst))
+
+
+def _without_resume_state(state: dict) -> dict:
+    """A loaded checkpoint without what only resuming needs: the optimiser state and
+    ``extra["grad_scaler"]``."""
+    state = dict(state)
     state["optimizer"] = None
     state["extra"] = {k: v for k, v in dict(state.get("extra") or {}).items()
                       if k != "grad_scaler"}
-    return _write_state(state, Path(dst))
+    return state
 
 
 def ensemble_copy(srcs: list[str | Path], dst: str | Path) -> Path:
@@ -188,17 +194,14 @@ def ensemble_copy(srcs: list[str | Path], dst: str | Path) -> Path:
         raise CheckpointError(f"an ensemble wants at least 2 checkpoints, got {len(srcs)}")
     states = [load_checkpoint(p) for p in srcs]
     first = states[0]
-    for p, st in zip(srcs[1:], states[1:]):
+    for p, st in zip(srcs, states):
+        if st.get("ensemble"):
+            raise CheckpointError(f"{p} is an ensemble already; give its members instead")
         if st["network"] != first["network"]:
             raise CheckpointError(f"{p}: its network configuration differs from {srcs[0]}'s")
         if sorted(st["objects"]) != sorted(first["objects"]):
             raise CheckpointError(f"{p}: its object table differs from {srcs[0]}'s")
-        if st.get("ensemble"):
-            raise CheckpointError(f"{p} is an ensemble already; give its members instead")
-    state = dict(first)
-    state["optimizer"] = None
-    state["extra"] = {k: v for k, v in dict(state.get("extra") or {}).items()
-                      if k != "grad_scaler"}
+    state = _without_resume_state(first)
     state["ensemble"] = [st["model"] for st in states[1:]]
     return _write_state(state, Path(dst))
 

@@ -139,6 +139,8 @@ def test_ensemble_copy_rejects_what_cannot_be_pooled(ckpt, tmp_path):
     packed = ensemble_copy([ckpt, ckpt], tmp_path / "ens.pt")
     with pytest.raises(CheckpointError, match="ensemble already"):
         ensemble_copy([ckpt, packed], tmp_path / "x.pt")
+    with pytest.raises(CheckpointError, match="ensemble already"):       # first, too
+        ensemble_copy([packed, ckpt], tmp_path / "x.pt")
     assert not (tmp_path / "x.pt").exists()
 
 
