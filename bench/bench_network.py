@@ -11,6 +11,11 @@ Target (issue: REDE network): light preset, B = 16, N = 500, S = 128, forward + 
 25 ms per object on the 2-core CPU.
 
     python bench/bench_network.py --presets light resnet18 --batch-sizes 1 16 --threads 0 2
+
+The training recipe's sizes (the ceiling of ``bench/bench_train.py``'s samples/s: the
+network's forward and backward alone, without data, loss or optimiser):
+
+    python bench/bench_network.py --batch-sizes 16 --n-points 256 --crop 96 --threads 1 2 --amp
 """
 from __future__ import annotations
 
@@ -61,6 +66,8 @@ def main(argv=None) -> None:
                    help="torch intra-op threads to try (0 = the default)")
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--no-train", action="store_true", help="skip the training-step timing")
+    p.add_argument("--amp", action="store_true",
+                   help="also time the training step under bf16 autocast (rede train --amp)")
     p.add_argument("--device", default="cpu")
     args = p.parse_args(argv)
 
@@ -106,12 +113,17 @@ def main(argv=None) -> None:
                     net.train()
                     target = torch.zeros(B, args.n_points, K, 3, device=device)
 
-                    def step():
+                    def step(amp=False):
                         net.zero_grad(set_to_none=True)
-                        out = net(rgb, pts, choose, obj)
-                        torch.nn.functional.smooth_l1_loss(out["offsets"], target).backward()
+                        with torch.autocast(device.type, torch.bfloat16, enabled=amp):
+                            out = net(rgb, pts, choose, obj)
+                        torch.nn.functional.smooth_l1_loss(out["offsets"].float(),
+                                                           target).backward()
                     tr = _timed(step, device, max(3, args.repeats // 2))
                     line += f" | train step {tr[0] / B:7.2f} ms/obj (min {tr[1] / B:6.2f})"
+                    if args.amp:
+                        tr = _timed(lambda: step(True), device, max(3, args.repeats // 2))
+                        line += f", bf16 {tr[0] / B:7.2f} (min {tr[1] / B:6.2f})"
                 print(line, flush=True)
     torch.set_num_threads(default_threads)
 

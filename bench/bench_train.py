@@ -1,79 +1,129 @@
-"""Training throughput: samples per second of ``rede train``'s loop, with and without the
-crop cache.
+"""Training throughput: samples per second of ``rede train``'s loop, today's code against the
+code of an earlier revision.
 
-    python bench/bench_train.py --data data/ycb_sim [--steps 60] [--workers 2] [--threads 1] [--amp]
+    python bench/bench_train.py --data data/ycb_sim --baseline-rev bdd0e00 [--steps 200]
+        [--rounds 3] [--pose-loss] [--json FILE]
 
-Runs the library's training loop (:func:`rede.train.train`, the shipped recipe
-``configs/ycb_sim/train.yaml``, no validation) for ``--steps`` steps twice: decoding every
-sample's frame (``crop_cache: false``, how the first models were trained) and from the crop
-cache (:mod:`rede.crop_cache`, built before the timing starts, once per data set and crop
-setting).  The offset loss alone is timed (``--pose-loss`` adds the DOE pose loss from the
-first step).  ``--amp`` adds a third arm: the crop cache with the network under bf16
-autocast (``amp: true``; on the CPU, bf16).  Prints samples/s of each and their ratio to
-decoding frames (target: at least 3x).
+Each arm is one ``rede train`` run of ``--steps`` steps (one epoch, no validation, the
+recipe ``configs/ycb_sim/train.yaml``) in its own process, and its rate is the steps times
+the batch over the epoch's ``seconds`` in ``log.csv``: the training loop alone, the same
+clock for every arm, without the imports, the data set's index and the crop cache's check
+that a run pays once.  The arms, each in its best configuration on 2 cores (measured:
+docs/learning.md, "Training throughput"):
+
+- ``baseline``: with ``--baseline-rev REV``, the code at git revision ``REV`` (checked out
+  in a temporary worktree) with *its own* recipe: how training ran before;
+- ``decoding frames``: today's code without the crop cache (``crop_cache: false``), one
+  data-loader worker and one torch thread;
+- ``crop cache``: the recipe as it is (the crop cache, no worker, two torch threads);
+- ``crop cache + bf16``: the same with the network under bf16 autocast (``--amp``);
+- ``crop cache, 2 processes`` (and ``+ bf16``): data-parallel, ``torchrun
+  --nproc_per_node=2`` with one torch thread each (the same batch of 16, 8 per process).
+
+The arms run interleaved, ``--rounds`` times, so that a slow minute of the machine does not
+fall on one arm only; the median of each arm's rounds is reported, with its ratio to the
+baseline (target: at least 3x).  ``--pose-loss`` times the DOE pose loss from the first step.
 """
 from __future__ import annotations
 
 import argparse
-import dataclasses
+import csv
+import json
+import os
+import statistics
+import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+REPO = Path(__file__).resolve().parents[1]
+RECIPE = Path("configs/ycb_sim/train.yaml")
+
+#: (name, processes, extra ``rede train`` arguments) of today's arms.
+ARMS = (
+    ("decoding frames", 1, ["--set", "crop_cache=false", "--num-workers", "1", "--threads", "1"]),
+    ("crop cache", 1, ["--num-workers", "0", "--threads", "2"]),
+    ("crop cache + bf16", 1, ["--num-workers", "0", "--threads", "2", "--amp"]),
+    ("crop cache, 2 processes", 2, ["--num-workers", "0", "--threads", "1"]),
+    ("2 processes + bf16", 2, ["--num-workers", "0", "--threads", "1", "--amp"]),
+)
+
+
+def epoch_rate(log_csv: Path, batch_size: int) -> float:
+    """Samples per second of the first epoch row of a ``rede train`` log.csv."""
+    with open(log_csv, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["kind"] == "epoch"]
+    if not rows:
+        raise RuntimeError(f"{log_csv}: no epoch row (did the run finish?)")
+    return int(rows[0]["step"]) * batch_size / float(rows[0]["seconds"])
+
+
+def run_arm(code: Path, config: Path, data: Path, split: str, steps: int, processes: int,
+            extra: list[str], out: Path, pose_loss: bool) -> float:
+    """One timed ``rede train`` run of the package at ``code`` (``processes > 1``: under
+    torchrun) -> samples/s."""
+    launch = [sys.executable, "-m", "torch.distributed.run", "--standalone",
+              f"--nproc_per_node={processes}", "-m"] if processes > 1 else [sys.executable, "-m"]
+    cmd = [*launch, "rede.cli", "train", "--data", str(data), "--split", split,
+           "--out", str(out), "--config", str(config), "--epochs", "1",
+           "--max-steps-per-epoch", str(steps), "--val-fraction", "0", "--quiet", *extra]
+    if pose_loss:
+        cmd += ["--set", "pose_loss_start_epoch=0"]
+    env = {**os.environ, "PYTHONPATH": str(code)}
+    res = subprocess.run(cmd, cwd=code, env=env, capture_output=True, text=True)
+    if res.returncode:
+        raise RuntimeError(f"{' '.join(cmd)} failed ({res.returncode}):\n{res.stderr[-2000:]}")
+    return epoch_rate(out / "log.csv", 16)
 
 
 def main(argv=None) -> int:
-    from rede.core.logs import configure_logging
-    configure_logging()
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, required=True, help="BOP data set (rede datagen)")
     p.add_argument("--split", default="train")
-    p.add_argument("--steps", type=int, default=60)
-    p.add_argument("--workers", type=int, default=2, help="data-loader workers")
-    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--steps", type=int, default=200, help="steps of batch 16 per arm")
+    p.add_argument("--rounds", type=int, default=3, help="interleaved repetitions of the arms")
+    p.add_argument("--baseline-rev", help="git revision whose training loop is the baseline "
+                                          "(bdd0e00: the code when the throughput target was set)")
     p.add_argument("--pose-loss", action="store_true", help="time the pose loss too")
-    p.add_argument("--config", type=Path, help="TrainConfig YAML (default: the recipe)")
-    p.add_argument("--amp", action="store_true",
-                   help="also time the crop cache with bf16 autocast (amp: true)")
+    p.add_argument("--json", type=Path, help="write the rates of every round here")
     a = p.parse_args(argv)
-
-    import torch
-
-    from rede.core.config import build_config
-    from rede.crop_cache import build_crop_cache, default_cache_root
-    from rede.train import TrainConfig, build_datasets, train
-
-    torch.set_num_threads(a.threads)
-    recipe = a.config or Path(__file__).resolve().parents[1] / "configs/ycb_sim/train.yaml"
-    base = build_config(TrainConfig, None, recipe)
-    base = dataclasses.replace(base, epochs=1, max_steps_per_epoch=a.steps, val_fraction=0.0,
-                               num_workers=a.workers, log_every=10 ** 6,
-                               pose_loss_start_epoch=0 if a.pose_loss else 10 ** 6)
-    _, train_ds, _, _ = build_datasets(base, a.data, a.split)
-    t = time.perf_counter()
-    build_crop_cache(train_ds.source, default_cache_root(), base.data.crop_size,
-                     base.data.crop_scale, base.data.crop_margin, workers=a.workers,
-                     progress=True)
-    print(f"crop cache of {len(train_ds)} samples ready in {time.perf_counter() - t:.1f} s "
-          f"(once per data set)")
-    arms = [("decoding frames", False, False), ("crop cache", True, False)]
-    if a.amp:
-        arms.append(("crop cache + bf16", True, True))
-    rates = {}
-    for name, cached, amp in arms:
-        cfg = dataclasses.replace(base, crop_cache=cached, amp=amp, amp_dtype="bf16")
-        with tempfile.TemporaryDirectory() as tmp:
-            t = time.perf_counter()
-            res = train(cfg, a.data, a.split, Path(tmp) / "run", progress=False)
-            dt = time.perf_counter() - t
-        rates[name] = res["step"] * cfg.batch_size / dt
-        print(f"{name:18s}: {res['step']} steps of {cfg.batch_size} in {dt:6.1f} s = "
-              f"{rates[name]:6.1f} samples/s ({a.workers} workers, {a.threads} torch thread(s))")
-    for name, _, _ in arms[1:]:
-        print(f"ratio {name} / decoding frames: {rates[name] / rates['decoding frames']:.2f}x")
+    if a.steps < 1 or a.rounds < 1:
+        p.error("--steps and --rounds must be >= 1")
+    data = a.data.resolve()
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        arms = [(name, REPO, n, extra) for name, n, extra in ARMS]
+        if a.baseline_rev:
+            tree = tmp / "baseline"
+            subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "-q",
+                            str(tree), a.baseline_rev], check=True)
+            arms.insert(0, (f"baseline ({a.baseline_rev})", tree, 1, ["--threads", "1"]))
+        try:
+            rates: dict[str, list[float]] = {name: [] for name, _, _, _ in arms}
+            for r in range(a.rounds):
+                for k, (name, code, n, extra) in enumerate(arms):
+                    rate = run_arm(code, code / RECIPE, data, a.split, a.steps, n, extra,
+                                   tmp / f"run_{r}_{k}", a.pose_loss)
+                    rates[name].append(rate)
+                    print(f"round {r + 1}/{a.rounds} {name:24s}: {rate:6.1f} samples/s",
+                          flush=True)
+        finally:
+            if a.baseline_rev:
+                subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force",
+                                str(tmp / "baseline")], check=False)
+    ref_name = arms[0][0] if a.baseline_rev else "decoding frames"
+    ref = statistics.median(rates[ref_name])
+    print(f"\nmedian of {a.rounds} rounds, {a.steps} steps of 16, the loop alone:")
+    for name, _, n, extra in arms:
+        med = statistics.median(rates[name])
+        print(f"{name:24s}: {med:6.1f} samples/s  {med / ref:4.2f}x {ref_name}  "
+              f"(rounds: {', '.join(f'{x:.1f}' for x in rates[name])}; {n} process(es), "
+              f"{' '.join(extra)})")
+    if a.json:
+        a.json.write_text(json.dumps({"steps": a.steps, "rounds": a.rounds,
+                                      "baseline_rev": a.baseline_rev, "pose_loss": a.pose_loss,
+                                      "rates": rates}, indent=1))
     return 0
 
 

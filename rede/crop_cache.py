@@ -93,11 +93,13 @@ def crop_record(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, box: np.nd
 
 
 def cache_key(source, side: int, crop_scale: float, crop_margin: int) -> str:
-    """A hash of the samples' list (their refs, and their poses where the source has them)
-    and the crop settings."""
+    """A hash of the samples' list (their refs, and their poses where the source has them),
+    the data set's folder (resolved: ``data/x`` and ``/abs/data/x`` share one cache) and the
+    crop settings."""
     h = hashlib.sha256()
+    root = getattr(source, "root", "")
     h.update(json.dumps([VERSION, int(side), float(crop_scale), int(crop_margin),
-                         str(getattr(source, "root", "")),
+                         str(Path(root).resolve()) if str(root) else "",
                          str(getattr(source, "split", ""))]).encode())
     h.update(np.ascontiguousarray(source.refs, np.int64).tobytes())
     poses = getattr(source, "T_cam_model", None)       # BOPFrameSource has them

@@ -92,18 +92,39 @@ def symmetric_offset_loss(offsets: Tensor, points: Tensor, keypoints: Tensor, R_
     object's symmetry is then right for the votes too: without it, the votes of a symmetric
     object are pulled towards the average of its equivalent keypoint sets, its centre.  With
     only the identity in every row this is :func:`offset_loss`.
+
+    The minimum's gradient is that of its argmin, so the argmin is found without gradient,
+    over the rows with a symmetry only, and the loss is taken once, against each sample's
+    chosen targets: the same value and gradient as differentiating through all ``S`` sets,
+    without keeping ``S`` copies of the (B, N, K, 3) votes for the backward pass (with a
+    continuous symmetry in the batch, S is 36).
     """
-    used = max(1, int(sym_mask.sum(1).max()))       # real rows come first: drop the padding
-    T, sym_mask = sym_transforms[:, :used].to(offsets.dtype), sym_mask[:, :used]
-    kp = keypoints.to(offsets.dtype)
-    kp_s = kp.unsqueeze(1) @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]  # (B,S,K,3)
-    posed = kp_s @ R_gt.to(offsets.dtype).unsqueeze(1).transpose(-1, -2) \
-        + t_gt.to(offsets.dtype)[:, None, None]
-    targets = posed.unsqueeze(2) - points.to(offsets.dtype)[:, None, :, None]   # (B,S,N,K,3)
-    per = F.smooth_l1_loss(offsets.unsqueeze(1).expand_as(targets), targets.detach(),
-                           beta=smooth_l1_beta, reduction="none").mean(dim=(2, 3, 4))
-    per = torch.where(sym_mask.to(per.device).bool(), per, torch.full_like(per, torch.inf))
-    return per.min(dim=1).values.mean()
+    dtype = offsets.dtype
+    kp = keypoints.to(dtype)
+    R, t = R_gt.to(dtype), t_gt.to(dtype)
+    pts = points.to(dtype)
+    T = sym_transforms.to(device=offsets.device, dtype=dtype)
+    sym_mask = sym_mask.to(offsets.device).bool()
+    choice = torch.zeros(offsets.shape[0], dtype=torch.long, device=offsets.device)
+    rows = sym_mask[:, 1:].any(dim=1).nonzero().squeeze(1)
+    if rows.numel():
+        with torch.no_grad():
+            used = int(sym_mask[rows].sum(1).max())   # real rows come first: drop the padding
+            Ts, ms = T[rows, :used], sym_mask[rows, :used]
+            kp_s = kp[rows].unsqueeze(1) @ Ts[..., :3, :3].transpose(-1, -2) \
+                + Ts[..., None, :3, 3]                                         # (b, S, K, 3)
+            posed = kp_s @ R[rows].unsqueeze(1).transpose(-1, -2) + t[rows][:, None, None]
+            targets = posed.unsqueeze(2) - pts[rows][:, None, :, None]      # (b, S, N, K, 3)
+            per = F.smooth_l1_loss(offsets.detach()[rows].unsqueeze(1).expand_as(targets),
+                                   targets, beta=smooth_l1_beta,
+                                   reduction="none").mean(dim=(2, 3, 4))
+            per = torch.where(ms, per, torch.full_like(per, torch.inf))
+            choice[rows] = per.argmin(dim=1)
+    Tc = T[torch.arange(len(choice), device=choice.device), choice]               # (B, 4, 4)
+    kp_c = kp @ Tc[:, :3, :3].transpose(-1, -2) + Tc[:, None, :3, 3]              # (B, K, 3)
+    posed = kp_c @ R.transpose(-1, -2) + t[:, None]
+    return F.smooth_l1_loss(offsets, (posed[:, None] - pts[:, :, None]).detach(),
+                            beta=smooth_l1_beta)
 
 
 def rotation_distance(R: Tensor, R_gt: Tensor) -> Tensor:

@@ -607,6 +607,20 @@ def train(cfg: TrainConfig, data_root: str | Path, split: str, out_dir: str | Pa
         return _train(cfg, roots, split, Path(out_dir), progress, resume, on_epoch_end, dist)
 
 
+def make_adam(params, lr: float, weight_decay: float = 0.0):
+    """``torch.optim.Adam`` with PyTorch's fused kernel where the parameters' device has one
+    (the CPU and CUDA): one kernel over every parameter instead of a loop of small tensor
+    ops per parameter, the same update up to float rounding; the plain implementation
+    elsewhere.  Its state dict is the plain one's, so checkpoints move between the two."""
+    import torch
+
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay, fused=True)
+    except (RuntimeError, ValueError):      # a device without the fused kernel
+        return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
+
+
 def local_batch_size(batch_size: int, world_size: int) -> int:
     """Each process's share of the global ``batch_size`` (ConfigError unless it divides)."""
     if batch_size % world_size:
@@ -728,7 +742,7 @@ def _open_run(cfg: TrainConfig, data_root, split: str, out_dir: Path, progress: 
                     find_unused_parameters=not every_step_trains_every_parameter(
                         cfg, start_epoch))
     model = unwrap(net)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    optimizer = make_adam(model.parameters(), cfg.lr, cfg.weight_decay)
     step, history = 0, []
     if state is not None:
         optimizer.load_state_dict(state["optimizer"])

@@ -219,7 +219,7 @@ def train_refiner(cfg: RefinerTrainConfig, ckpt: str | Path, data_root: str | Pa
         refiner_distances,
         train_refiner_step,
     )
-    from rede.train import TrainConfig, attach_crop_cache, build_datasets
+    from rede.train import TrainConfig, attach_crop_cache, build_datasets, make_adam
 
     ckpt, data_root, out_dir = Path(ckpt), Path(data_root), Path(out_dir)
     last_path, refined_path = out_dir / LAST_NAME, out_dir / REFINED_NAME
@@ -266,7 +266,7 @@ def train_refiner(cfg: RefinerTrainConfig, ckpt: str | Path, data_root: str | Pa
 
     torch.manual_seed(cfg.seed)
     refiner = PoseRefiner(cfg.refiner).to(device)
-    optimizer = torch.optim.Adam(refiner.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    optimizer = make_adam(refiner.parameters(), cfg.lr, cfg.weight_decay)
     start_epoch, step, history = 0, 0, []
     if state is not None:
         refiner.load_state_dict(state["refiner"]["model"])

@@ -80,6 +80,22 @@ def test_cache_is_reused_and_keyed_by_its_settings(cached, root):
     assert (s["choose"] < CFG.crop_size ** 2).all()
 
 
+def test_cache_key_does_not_depend_on_how_the_folder_is_spelled(cached, root, monkeypatch):
+    from rede.crop_cache import cache_key
+
+    source, _ = cached
+    monkeypatch.chdir(root.parent)
+    relative = BOPFrameSource(root.relative_to(root.parent), "test", CFG.min_visib_fract,
+                              CFG.min_valid_points)
+    assert str(relative.root) != str(source.root)
+    args = (CFG.crop_size, CFG.crop_scale, CFG.crop_margin)
+    assert cache_key(relative, *args) == cache_key(source, *args)
+    # another data set's folder is another cache, even with the same samples
+    copy = BOPFrameSource(root, "test", CFG.min_visib_fract, CFG.min_valid_points)
+    copy.root = root.parent / "elsewhere"
+    assert cache_key(copy, *args) != cache_key(source, *args)
+
+
 def test_dataset_items_from_the_cache(cached, root):
     source, cache = cached
     ds = BOPPoseDataset(root, "test", CFG, train=True)

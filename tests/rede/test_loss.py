@@ -218,6 +218,48 @@ def test_symmetric_offset_loss_takes_the_closest_equivalent_pose():
                                                      0.01), offset_loss(offsets, targets, 0.01))
 
 
+def _symmetric_offset_loss_through_every_set(offsets, points, keypoints, R_gt, t_gt, T, mask,
+                                             beta):
+    """The definition, differentiated through all S target sets at once."""
+    kp_s = keypoints.unsqueeze(1) @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]
+    posed = kp_s @ R_gt.unsqueeze(1).transpose(-1, -2) + t_gt[:, None, None]
+    targets = posed.unsqueeze(2) - points[:, None, :, None]
+    per = torch.nn.functional.smooth_l1_loss(offsets.unsqueeze(1).expand_as(targets), targets,
+                                             beta=beta, reduction="none").mean(dim=(2, 3, 4))
+    return torch.where(mask, per, torch.full_like(per, torch.inf)).min(dim=1).values.mean()
+
+
+def test_symmetric_offset_loss_has_the_gradient_of_its_definition():
+    import roma
+
+    from rede.loss import symmetric_offset_loss
+
+    g = torch.Generator().manual_seed(1)
+    B, N, K, S = 6, 40, 9, 12
+    kps = torch.randn(B, K, 3, generator=g, dtype=torch.float64) * 0.05
+    R_gt = roma.random_rotmat(B, generator=g, dtype=torch.float64)
+    t_gt = torch.tensor([0.0, 0.0, 0.8], dtype=torch.float64).expand(B, 3)
+    pts = torch.randn(B, N, 3, generator=g, dtype=torch.float64) * 0.03 + t_gt[:, None]
+    T = torch.eye(4, dtype=torch.float64).repeat(B, S, 1, 1)
+    T[:, 1:, :3, :3] = roma.random_rotmat(B * (S - 1), generator=g,
+                                          dtype=torch.float64).view(B, S - 1, 3, 3)
+    mask = torch.zeros(B, S, dtype=torch.bool)
+    mask[:, 0] = True
+    mask[0], mask[1, :3], mask[4, :2] = True, True, True     # rows 2, 3, 5: no symmetry
+    votes = (kps @ T[:, 5, :3, :3].transpose(1, 2)) @ R_gt.transpose(1, 2) + t_gt[:, None]
+    offsets = votes[:, None] - pts[:, :, None] \
+        + torch.randn(B, N, K, 3, generator=g, dtype=torch.float64) * 0.01
+    a = offsets.clone().requires_grad_()
+    b = offsets.clone().requires_grad_()
+    got = symmetric_offset_loss(a, pts, kps, R_gt, t_gt, T, mask, 0.01)
+    want = _symmetric_offset_loss_through_every_set(b, pts, kps, R_gt, t_gt, T, mask, 0.01)
+    got.backward()
+    want.backward()
+    torch.testing.assert_close(got, want)
+    torch.testing.assert_close(a.grad, b.grad)
+    assert a.grad.abs().sum() > 0
+
+
 def test_confidence_loss_trains_only_the_confidences_towards_accurate_votes():
     from rede.loss import confidence_loss
     torch.manual_seed(0)
