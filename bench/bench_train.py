@@ -22,7 +22,9 @@ docs/learning.md, "Training throughput"):
 
 The arms run interleaved, ``--rounds`` times, so that a slow minute of the machine does not
 fall on one arm only; the median of each arm's rounds is reported, with its ratio to the
-baseline (target: at least 3x).  ``--pose-loss`` times the DOE pose loss from the first step.
+baseline (target: at least 3x).  ``--pose-loss`` times the DOE pose loss from the first step,
+and adds an arm whose pose loss reads its residuals from distance fields (``distance_field:
+64``) instead of k-d-tree queries.
 """
 from __future__ import annotations
 
@@ -94,6 +96,9 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         arms = [(name, REPO, n, extra) for name, n, extra in ARMS]
+        if a.pose_loss:               # the pose loss's DOE residuals from distance fields
+            arms.append(("crop cache + fields", REPO, 1,
+                         ["--num-workers", "0", "--threads", "2", "--set", "distance_field=64"]))
         if a.baseline_rev:
             tree = tmp / "baseline"
             subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "-q",

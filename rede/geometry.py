@@ -50,8 +50,10 @@ class NeighbourIndex:
     ``backend``: ``"kdtree"`` one ``scipy.spatial.cKDTree`` per row, O(M log P) per query
     row, ~20x faster than brute force on CPU for P ~ 1000-2000; ``"cdist"`` brute force with
     ``torch.cdist`` in chunks of at most ``chunk_elements`` distances, the choice on GPUs;
-    ``"auto"``: kdtree for CPU (and ragged) references, cdist otherwise. No autograd: the
-    index is piecewise constant; callers recompute distances they differentiate.
+    ``"auto"``: kdtree for CPU (and ragged) references, cdist otherwise. The k-d trees are
+    queried with as many threads as torch uses (``torch.get_num_threads()``, the ``--threads``
+    of the commands). No autograd: the index is piecewise constant; callers recompute
+    distances they differentiate.
     """
 
     def __init__(self, refs: Tensor | Sequence, backend: str = "auto",
@@ -85,11 +87,15 @@ class NeighbourIndex:
         -> (dist (b, M), index (b, M) int64), with a trailing (k,) axis when ``k > 1``;
         beyond ``bound`` the distance is inf and the index a valid one (clipped)."""
         q = queries.detach()
-        sel = list(range(len(self.sizes))) if rows is None else [int(i) for i in
-                                                                  (rows.tolist() if isinstance(rows, Tensor) else rows)]
+        if rows is None:
+            sel = list(range(len(self.sizes)))
+        else:
+            sel = [int(i) for i in (rows.tolist() if isinstance(rows, Tensor) else rows)]
         if self.backend == "kdtree":
             qn = q.cpu().double().numpy()
-            res = [self.trees[r].query(qb, k=k, distance_upper_bound=bound) for r, qb in zip(sel, qn)]
+            workers = torch.get_num_threads()     # torch's thread budget, idle meanwhile
+            res = [self.trees[r].query(qb, k=k, distance_upper_bound=bound, workers=workers)
+                   for r, qb in zip(sel, qn)]
             d = torch.from_numpy(np.stack([x[0] for x in res])).to(q.device, q.dtype)
             i = np.stack([np.minimum(x[1], self.sizes[r] - 1) for r, x in zip(sel, res)])
             return d, torch.from_numpy(i).to(q.device, torch.long)

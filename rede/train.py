@@ -159,6 +159,12 @@ class TrainOptions:
         "help": "scene points scoring the DOE candidates (None: all)"})
     n_residual_model_points: Optional[int] = field(default=256, metadata={
         "help": "model points scoring the DOE candidates (None: all)"})
+    distance_field: Optional[int] = field(default=None, metadata={
+        "help": "read the pose loss's and the validation's DOE residuals from distance "
+                "fields of the whole model clouds, this many grid nodes per axis "
+                "(rede.distance_field; 64: the inference default), instead of k-d-tree "
+                "queries on n_residual_model_points random model points (None, how the "
+                "shipped model trained)"})
     pose_loss_start_epoch: int = field(default=5, metadata={
         "help": "first epoch (0-based) with the DOE pose loss; before it offsets only"})
     pose_weight_gradient: bool = field(default=False, metadata={
@@ -753,10 +759,13 @@ def _open_run(cfg: TrainConfig, data_root, split: str, out_dir: Path, progress: 
 
     # the pose loss and the validation keep the paper's minimal bank (the inference default,
     # rede.doe.inference_bank, is larger): every run's loss and log stay comparable
+    field_res = cfg.distance_field
     settings = EstimatorSettings(method="doe", temperature=cfg.temperature,
                                  bank_sizes=MINIMAL_BANK,
                                  n_residual_points=cfg.n_residual_points,
-                                 n_model_points=cfg.n_residual_model_points, seed=cfg.seed,
+                                 n_model_points=(cfg.n_residual_model_points if field_res is None
+                                                 else None),
+                                 distance_field=field_res, seed=cfg.seed,
                                  residual_grad=cfg.pose_weight_gradient)
     estimator = PoseEstimator(model, objects, cfg.data, settings, device)
     log = RunLog(out_dir / "log.csv", start_epoch if state is not None else 0,
@@ -840,10 +849,11 @@ def _train_step(run: _Run, batch: dict, use_pose: bool, loss_cfg, doe_gen) -> di
         return {k: v.float() if v.is_floating_point() else v for k, v in out.items()}
 
     b = {k: v.to(device) for k, v in batch.items()}
+    field = run.estimator.residual_field(b["obj_index"]) if use_pose else None
     out, est = predict_pose(forward if run.amp_dtype is not None else run.net,
                             b["rgb"], b["points"], b["choose"],
                             b["obj_index"], b["keypoints"] if use_pose else None,
-                            b["model_points"], run.settings, doe_gen)
+                            b["model_points"], run.settings, doe_gen, field)
     T = None if sym_T is None else sym_T[b["obj_index"]]
     M = None if sym_mask is None else sym_mask[b["obj_index"]]
     off_sym = None if off_T is None else {

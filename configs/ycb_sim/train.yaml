@@ -21,6 +21,8 @@ val_max_samples: 300
 temperature: 0.002       # DOE softmax temperature, metres
 n_residual_points: 128   # DOE candidate scoring on point subsets (speed)
 n_residual_model_points: 256
+# distance_field: 64    # pose-loss residuals from distance fields: 1.36x faster, the same
+#                       # model (docs/learning.md); off here to train as the shipped model did
 pose_weight_gradient: false  # residuals without gradient (the published code's way)
 pose_loss_start_epoch: 6 # offsets only before this epoch; the pose loss doubles a step's cost
 device: auto

@@ -104,6 +104,39 @@ def test_the_pose_loss_and_validation_use_the_minimal_bank(root, tmp_path, monke
     assert sizes_seen == {doe.MINIMAL_BANK}
 
 
+@pytest.mark.parametrize("field", [None, 16])
+def test_distance_field_scores_the_pose_loss_and_validation_from_the_whole_cloud(
+        root, tmp_path, monkeypatch, field):
+    """``distance_field: N`` reads every DOE residual of training (the pose loss) and of its
+    validation from the model clouds' distance fields; without it, k-d-tree queries on
+    ``n_residual_model_points`` random model points score them, as before."""
+    import rede.doe as doe
+    calls = {"field": 0, "tree": []}
+    real_field, real_tree = doe.candidate_field_residuals, doe.candidate_residuals
+
+    def spy_field(R, t, scene, residual_field):
+        calls["field"] += 1
+        assert residual_field[0].shape[-3:] == (field,) * 3
+        return real_field(R, t, scene, residual_field)
+
+    def spy_tree(R, t, model, scene, **kwargs):
+        calls["tree"].append(model.shape[1])
+        return real_tree(R, t, model, scene, **kwargs)
+    monkeypatch.setattr(doe, "candidate_field_residuals", spy_field)
+    monkeypatch.setattr(doe, "candidate_residuals", spy_tree)
+    cfg = fixtures_rede.tiny_config(epochs=1, pose_loss_start_epoch=0, max_steps_per_epoch=2,
+                                    distance_field=field, n_residual_model_points=50,
+                                    val_fraction=0.5, val_max_samples=4)
+    train(cfg, root, fixtures_rede.SPLIT, tmp_path / "run", progress=False)
+    state = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert state["step"] == 2 and all(np.isfinite(h["pose"]) for h in state["history"])
+    # (the validation's pose scores read the whole cloud, 200 points, by k-d tree either way)
+    if field is None:
+        assert calls["field"] == 0 and calls["tree"].count(50) >= 3   # 2 steps, validation
+    else:
+        assert calls["field"] >= 3 and 50 not in calls["tree"]
+
+
 @pytest.mark.parametrize("amp", [False, True])
 def test_amp_on_the_cpu_runs_the_network_under_bf16_autocast(root, tmp_path, monkeypatch, amp):
     """``amp: true`` on the CPU autocasts the network's forward to bf16 (and only it: the
