@@ -69,8 +69,8 @@ def run_arm(code: Path, config: Path, data: Path, split: str, steps: int, proces
     cmd = [*launch, "rede.cli", "train", "--data", str(data), "--split", split,
            "--out", str(out), "--config", str(config), "--epochs", "1",
            "--max-steps-per-epoch", str(steps), "--val-fraction", "0", "--quiet", *extra]
-    if pose_loss:
-        cmd += ["--set", "pose_loss_start_epoch=0"]
+    if pose_loss:                 # (a flag older revisions have too)
+        cmd += ["--pose-loss-start-epoch", "0"]
     env = {**os.environ, "PYTHONPATH": str(code)}
     res = subprocess.run(cmd, cwd=code, env=env, capture_output=True, text=True)
     if res.returncode:
@@ -100,7 +100,8 @@ def main(argv=None) -> int:
             arms.append(("crop cache + fields", REPO, 1,
                          ["--num-workers", "0", "--threads", "2", "--set", "distance_field=64"]))
         if a.baseline_rev:
-            tree = tmp / "baseline"
+            tree = tmp / "baseline"       # (prune: the worktrees of killed benches)
+            subprocess.run(["git", "-C", str(REPO), "worktree", "prune"], check=True)
             subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "-q",
                             str(tree), a.baseline_rev], check=True)
             arms.insert(0, (f"baseline ({a.baseline_rev})", tree, 1, ["--threads", "1"]))

@@ -206,7 +206,8 @@ def test_replicas_stay_in_sync(runs):
     from rede.doe import MINIMAL_BANK  # training validates on it
     est = PoseEstimator.from_checkpoint(out / "last.pt", temperature=cfg.temperature,
                                         bank_sizes=MINIMAL_BANK, n_residual_points=None,
-                                        n_model_points=None, seed=cfg.seed)
+                                        n_model_points=None, distance_field=cfg.distance_field,
+                                        seed=cfg.seed)
     val = validate(est, val_ds, cfg.val_max_samples, cfg.batch_size // 2, 0, False)
     last = state["history"][-1]
     assert last["val_count"] == val["count"] == len(val_ds)
