@@ -17,14 +17,14 @@ docs/learning.md, "Training throughput"):
   data-loader worker and one torch thread;
 - ``crop cache``: the recipe as it is (the crop cache, no worker, two torch threads);
 - ``crop cache + bf16``: the same with the network under bf16 autocast (``--amp``);
-- ``crop cache, 2 processes`` (and ``+ bf16``): data-parallel, ``torchrun
+- ``2 processes`` (and ``+ bf16``): the crop cache data-parallel, ``torchrun
   --nproc_per_node=2`` with one torch thread each (the same batch of 16, 8 per process).
 
 The arms run interleaved, ``--rounds`` times, so that a slow minute of the machine does not
 fall on one arm only; the median of each arm's rounds is reported, with its ratio to the
 baseline (target: at least 3x).  ``--pose-loss`` times the DOE pose loss from the first step,
-and adds an arm whose pose loss reads its residuals from distance fields (``distance_field:
-64``) instead of k-d-tree queries.
+and adds each crop-cache arm again with the pose loss's residuals read from distance fields
+(``distance_field: 64``) instead of k-d-tree queries.
 """
 from __future__ import annotations
 
@@ -46,7 +46,7 @@ ARMS = (
     ("decoding frames", 1, ["--set", "crop_cache=false", "--num-workers", "1", "--threads", "1"]),
     ("crop cache", 1, ["--num-workers", "0", "--threads", "2"]),
     ("crop cache + bf16", 1, ["--num-workers", "0", "--threads", "2", "--amp"]),
-    ("crop cache, 2 processes", 2, ["--num-workers", "0", "--threads", "1"]),
+    ("2 processes", 2, ["--num-workers", "0", "--threads", "1"]),
     ("2 processes + bf16", 2, ["--num-workers", "0", "--threads", "1", "--amp"]),
 )
 
@@ -89,6 +89,8 @@ def main(argv=None) -> int:
                                           "(bdd0e00: the code when the throughput target was set)")
     p.add_argument("--pose-loss", action="store_true", help="time the pose loss too")
     p.add_argument("--json", type=Path, help="write the rates of every round here")
+    p.add_argument("--arms", nargs="+", metavar="NAME",
+                   help="time only today's arms named exactly so (the baseline always runs)")
     a = p.parse_args(argv)
     if a.steps < 1 or a.rounds < 1:
         p.error("--steps and --rounds must be >= 1")
@@ -97,8 +99,15 @@ def main(argv=None) -> int:
         tmp = Path(tmp)
         arms = [(name, REPO, n, extra) for name, n, extra in ARMS]
         if a.pose_loss:               # the pose loss's DOE residuals from distance fields
-            arms.append(("crop cache + fields", REPO, 1,
-                         ["--num-workers", "0", "--threads", "2", "--set", "distance_field=64"]))
+            fields = ["--set", "distance_field=64"]
+            arms += [(f"{name} + fields", REPO, n, extra + fields) for name, n, extra in ARMS
+                     if name != "decoding frames"]
+        if a.arms:
+            unknown = set(a.arms) - {name for name, _, _, _ in arms}
+            if unknown:
+                p.error(f"--arms: no arm named {sorted(unknown)}; the arms: "
+                        f"{[name for name, _, _, _ in arms]}")
+            arms = [arm for arm in arms if arm[0] in a.arms]
         if a.baseline_rev:
             tree = tmp / "baseline"       # (prune: the worktrees of killed benches)
             subprocess.run(["git", "-C", str(REPO), "worktree", "prune"], check=True)
@@ -112,18 +121,20 @@ def main(argv=None) -> int:
                     rate = run_arm(code, code / RECIPE, data, a.split, a.steps, n, extra,
                                    tmp / f"run_{r}_{k}", a.pose_loss)
                     rates[name].append(rate)
-                    print(f"round {r + 1}/{a.rounds} {name:24s}: {rate:6.1f} samples/s",
+                    print(f"round {r + 1}/{a.rounds} {name:30s}: {rate:6.1f} samples/s",
                           flush=True)
         finally:
             if a.baseline_rev:
                 subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force",
                                 str(tmp / "baseline")], check=False)
-    ref_name = arms[0][0] if a.baseline_rev else "decoding frames"
+    names = [name for name, _, _, _ in arms]
+    ref_name = "decoding frames" if "decoding frames" in names and not a.baseline_rev \
+        else names[0]
     ref = statistics.median(rates[ref_name])
     print(f"\nmedian of {a.rounds} rounds, {a.steps} steps of 16, the loop alone:")
     for name, _, n, extra in arms:
         med = statistics.median(rates[name])
-        print(f"{name:24s}: {med:6.1f} samples/s  {med / ref:4.2f}x {ref_name}  "
+        print(f"{name:30s}: {med:6.1f} samples/s  {med / ref:4.2f}x {ref_name}  "
               f"(rounds: {', '.join(f'{x:.1f}' for x in rates[name])}; {n} process(es), "
               f"{' '.join(extra)})")
     if a.json:
