@@ -2,14 +2,14 @@
 code of an earlier revision.
 
     python bench/bench_train.py --data data/ycb_sim --baseline-rev bdd0e00 [--steps 200]
-        [--rounds 3] [--pose-loss] [--json FILE]
+        [--rounds 3] [--pose-loss] [--arms NAME ...] [--json FILE]
 
 Each arm is one ``rede train`` run of ``--steps`` steps (one epoch, no validation, the
 recipe ``configs/ycb_sim/train.yaml``) in its own process, and its rate is the steps times
 the batch over the epoch's ``seconds`` in ``log.csv``: the training loop alone, the same
 clock for every arm, without the imports, the data set's index and the crop cache's check
 that a run pays once.  The arms, each in its best configuration on 2 cores (measured:
-docs/learning.md, "Training throughput"):
+docs/learning.md, "Training throughput against the code the target was set on"):
 
 - ``baseline``: with ``--baseline-rev REV``, the code at git revision ``REV`` (checked out
   in a temporary worktree) with *its own* recipe: how training ran before;
