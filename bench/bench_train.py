@@ -6,10 +6,11 @@ code of an earlier revision.
 
 Each arm is one ``rede train`` run of ``--steps`` steps (one epoch, no validation, the
 recipe ``configs/ycb_sim/train.yaml``) in its own process, and its rate is the steps times
-the batch over the epoch's ``seconds`` in ``log.csv``: the training loop alone, the same
-clock for every arm, without the imports, the data set's index and the crop cache's check
-that a run pays once.  The arms, each in its best configuration on 2 cores (measured:
-docs/learning.md, "Training throughput against the code the target was set on"):
+the run's batch (its ``config.yaml``) over the epoch's ``seconds`` in ``log.csv``: the
+training loop alone, the same clock for every arm, without the imports, the data set's
+index and the crop cache's check that a run pays once.  The arms, each in its best
+configuration on 2 cores (measured: docs/learning.md, "Training throughput against the code
+the target was set on"):
 
 - ``baseline``: with ``--baseline-rev REV``, the code at git revision ``REV`` (checked out
   in a temporary worktree) with *its own* recipe: how training ran before;
@@ -51,12 +52,17 @@ ARMS = (
 )
 
 
-def epoch_rate(log_csv: Path, batch_size: int) -> float:
-    """Samples per second of the first epoch row of a ``rede train`` log.csv."""
-    with open(log_csv, newline="") as f:
+def epoch_rate(run: Path) -> float:
+    """Samples per second of the first epoch of a ``rede train`` run folder: its log.csv's
+    steps and seconds, and the batch size of its own config.yaml (a revision's recipe may
+    have another)."""
+    import yaml
+
+    with open(run / "log.csv", newline="") as f:
         rows = [r for r in csv.DictReader(f) if r["kind"] == "epoch"]
     if not rows:
-        raise RuntimeError(f"{log_csv}: no epoch row (did the run finish?)")
+        raise RuntimeError(f"{run / 'log.csv'}: no epoch row (did the run finish?)")
+    batch_size = int(yaml.safe_load((run / "config.yaml").read_text())["batch_size"])
     return int(rows[0]["step"]) * batch_size / float(rows[0]["seconds"])
 
 
@@ -75,7 +81,7 @@ def run_arm(code: Path, config: Path, data: Path, split: str, steps: int, proces
     res = subprocess.run(cmd, cwd=code, env=env, capture_output=True, text=True)
     if res.returncode:
         raise RuntimeError(f"{' '.join(cmd)} failed ({res.returncode}):\n{res.stderr[-2000:]}")
-    return epoch_rate(out / "log.csv", 16)
+    return epoch_rate(out)
 
 
 def main(argv=None) -> int:
@@ -83,7 +89,7 @@ def main(argv=None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, required=True, help="BOP data set (rede datagen)")
     p.add_argument("--split", default="train")
-    p.add_argument("--steps", type=int, default=200, help="steps of batch 16 per arm")
+    p.add_argument("--steps", type=int, default=200, help="steps per arm (of the recipe's batch, 16)")
     p.add_argument("--rounds", type=int, default=3, help="interleaved repetitions of the arms")
     p.add_argument("--baseline-rev", help="git revision whose training loop is the baseline "
                                           "(bdd0e00: the code when the throughput target was set)")
@@ -131,7 +137,7 @@ def main(argv=None) -> int:
     ref_name = "decoding frames" if "decoding frames" in names and not a.baseline_rev \
         else names[0]
     ref = statistics.median(rates[ref_name])
-    print(f"\nmedian of {a.rounds} rounds, {a.steps} steps of 16, the loop alone:")
+    print(f"\nmedian of {a.rounds} rounds, {a.steps} steps, the loop alone:")
     for name, _, n, extra in arms:
         med = statistics.median(rates[name])
         print(f"{name:30s}: {med:6.1f} samples/s  {med / ref:4.2f}x {ref_name}  "

@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from rede.geometry import nearest_neighbors, safe_norm
+from rede.geometry import nearest_neighbors, safe_norm, transform_points
 
 #: Added to the confidences' sum in :func:`confidence_loss` (bounds its gradient).
 CONFIDENCE_EPS = 1e-4
@@ -79,6 +79,15 @@ def offset_loss(offsets: Tensor, targets: Tensor, smooth_l1_beta: float = 1.0) -
     return F.smooth_l1_loss(offsets, targets.to(offsets.dtype), beta=smooth_l1_beta)
 
 
+def _offset_targets(keypoints: Tensor, T: Tensor, R: Tensor, t: Tensor,
+                    points: Tensor) -> Tensor:
+    """Point -> keypoint offsets of the model keypoints moved by a model -> model transform,
+    then posed: keypoints (..., K, 3), T (..., 4, 4), R (..., 3, 3), t (..., 3), points
+    (..., N, 3) (leading dims broadcast) -> (..., N, K, 3), ``R (T kp) + t - point``."""
+    posed = transform_points(R, t, transform_points(T[..., :3, :3], T[..., :3, 3], keypoints))
+    return posed.unsqueeze(-3) - points.unsqueeze(-2)
+
+
 def symmetric_offset_loss(offsets: Tensor, points: Tensor, keypoints: Tensor, R_gt: Tensor,
                           t_gt: Tensor, sym_transforms: Tensor, sym_mask: Tensor,
                           smooth_l1_beta: float = 1.0) -> Tensor:
@@ -105,26 +114,22 @@ def symmetric_offset_loss(offsets: Tensor, points: Tensor, keypoints: Tensor, R_
     pts = points.to(dtype)
     T = sym_transforms.to(device=offsets.device, dtype=dtype)
     sym_mask = sym_mask.to(offsets.device).bool()
-    choice = torch.zeros(offsets.shape[0], dtype=torch.long, device=offsets.device)
+
+    everyone = torch.arange(offsets.shape[0], device=offsets.device)
+    choice = torch.zeros_like(everyone)
     rows = sym_mask[:, 1:].any(dim=1).nonzero().squeeze(1)
     if rows.numel():
         with torch.no_grad():
             used = int(sym_mask[rows].sum(1).max())   # real rows come first: drop the padding
-            Ts, ms = T[rows, :used], sym_mask[rows, :used]
-            kp_s = kp[rows].unsqueeze(1) @ Ts[..., :3, :3].transpose(-1, -2) \
-                + Ts[..., None, :3, 3]                                         # (b, S, K, 3)
-            posed = kp_s @ R[rows].unsqueeze(1).transpose(-1, -2) + t[rows][:, None, None]
-            targets = posed.unsqueeze(2) - pts[rows][:, None, :, None]      # (b, S, N, K, 3)
-            per = F.smooth_l1_loss(offsets.detach()[rows].unsqueeze(1).expand_as(targets),
-                                   targets, beta=smooth_l1_beta,
+            every_set = _offset_targets(kp[rows, None], T[rows, :used], R[rows, None],
+                                        t[rows, None], pts[rows, None])     # (b, S, N, K, 3)
+            per = F.smooth_l1_loss(offsets.detach()[rows].unsqueeze(1).expand_as(every_set),
+                                   every_set, beta=smooth_l1_beta,
                                    reduction="none").mean(dim=(2, 3, 4))
-            per = torch.where(ms, per, torch.full_like(per, torch.inf))
+            per = torch.where(sym_mask[rows, :used], per, torch.full_like(per, torch.inf))
             choice[rows] = per.argmin(dim=1)
-    Tc = T[torch.arange(len(choice), device=choice.device), choice]               # (B, 4, 4)
-    kp_c = kp @ Tc[:, :3, :3].transpose(-1, -2) + Tc[:, None, :3, 3]              # (B, K, 3)
-    posed = kp_c @ R.transpose(-1, -2) + t[:, None]
-    return F.smooth_l1_loss(offsets, (posed[:, None] - pts[:, :, None]).detach(),
-                            beta=smooth_l1_beta)
+    chosen = _offset_targets(kp, T[everyone, choice], R, t, pts)              # (B, N, K, 3)
+    return F.smooth_l1_loss(offsets, chosen.detach(), beta=smooth_l1_beta)
 
 
 def rotation_distance(R: Tensor, R_gt: Tensor) -> Tensor:

@@ -759,13 +759,12 @@ def _open_run(cfg: TrainConfig, data_root, split: str, out_dir: Path, progress: 
 
     # the pose loss and the validation keep the paper's minimal bank (the inference default,
     # rede.doe.inference_bank, is larger): every run's loss and log stay comparable
-    field_res = cfg.distance_field
     settings = EstimatorSettings(method="doe", temperature=cfg.temperature,
                                  bank_sizes=MINIMAL_BANK,
                                  n_residual_points=cfg.n_residual_points,
-                                 n_model_points=(cfg.n_residual_model_points if field_res is None
-                                                 else None),
-                                 distance_field=field_res, seed=cfg.seed,
+                                 n_model_points=(cfg.n_residual_model_points
+                                                 if cfg.distance_field is None else None),
+                                 distance_field=cfg.distance_field, seed=cfg.seed,
                                  residual_grad=cfg.pose_weight_gradient)
     estimator = PoseEstimator(model, objects, cfg.data, settings, device)
     log = RunLog(out_dir / "log.csv", start_epoch if state is not None else 0,
