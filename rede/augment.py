@@ -86,11 +86,30 @@ def color_jitter(rgb: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) 
     return out
 
 
+_NORMAL_QUANTILES: np.ndarray | None = None
+
+
+def standard_normal_u16(rng: np.random.Generator, shape) -> np.ndarray:
+    """``shape`` float32 draws of a standard normal by inverse transform sampling: the
+    quantiles of 2^16 equal-probability bins (``ndtri((i + 0.5) / 2^16)``), indexed by
+    uniform 16-bit integers.  About 3x faster than ``Generator.standard_normal`` (the
+    training crops' RGB noise was a quarter of a sample's CPU time); the distribution is
+    truncated at +-4.3 sigma and quantised to 2^16 levels, far below one grey level at any
+    noise level that keeps an image readable."""
+    global _NORMAL_QUANTILES
+    if _NORMAL_QUANTILES is None:
+        from scipy.special import ndtri
+
+        _NORMAL_QUANTILES = ndtri((np.arange(1 << 16) + 0.5) / (1 << 16)).astype(np.float32)
+    return _NORMAL_QUANTILES.take(rng.integers(0, 1 << 16, shape, dtype=np.uint16))
+
+
 def add_rgb_noise(rgb: np.ndarray, rng: np.random.Generator, std: float) -> np.ndarray:
-    """(H, W, 3) uint8 + N(0, std^2) per channel, clipped -> (H, W, 3) uint8."""
+    """(H, W, 3) uint8 + N(0, std^2) per channel (:func:`standard_normal_u16`), clipped and
+    rounded -> (H, W, 3) uint8."""
     if std <= 0:
         return rgb.copy()
-    noise = rng.standard_normal(rgb.shape, np.float32) * np.float32(std)
+    noise = standard_normal_u16(rng, rgb.shape) * np.float32(std)
     return np.clip(rgb.astype(np.float32) + noise, 0, 255).round().astype(np.uint8)
 
 

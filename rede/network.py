@@ -49,6 +49,7 @@ Choices, documented here once:
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -164,9 +165,32 @@ class LightCNN(nn.Module):
         s3 = self.stage3(s2)
         out = self.proj[0](s1)
         for proj, s in zip(self.proj[1:], (s2, s3)):
-            out = out + F.interpolate(proj(s), size=s1.shape[-2:], mode="bilinear",
-                                      align_corners=False)
+            out = out + upsample_bilinear(proj(s), s1.shape[-2:])
         return out
+
+
+@functools.lru_cache(maxsize=32)
+def _interpolation_matrix(n_out: int, n_in: int, dtype: torch.dtype,
+                          device: torch.device) -> Tensor:
+    """(n_out, n_in): 1-D linear interpolation (``align_corners=False``) as a matrix, the
+    response of ``F.interpolate`` to each unit impulse."""
+    eye = torch.eye(n_in, dtype=torch.float64, device=device).unsqueeze(0)   # n_in channels
+    return F.interpolate(eye, size=n_out, mode="linear",
+                         align_corners=False)[0].T.to(dtype).contiguous()
+
+
+def upsample_bilinear(x: Tensor, size: tuple[int, int]) -> Tensor:
+    """``F.interpolate(x, size, mode="bilinear", align_corners=False)`` as two small matmuls
+    with its separable interpolation matrices: x (B, C, h, w) -> (B, C, H, W).
+
+    The same function (bilinear weights are products of the two 1-D ones), in ``x``'s dtype
+    as ``F.interpolate`` keeps it; its backward is two GEMMs instead of the CPU's
+    ``upsample_bilinear2d_backward`` loop (docs/learning.md, "Training throughput")."""
+    H, W = int(size[0]), int(size[1])
+    with torch.autocast(x.device.type, enabled=False):
+        Mh = _interpolation_matrix(H, x.shape[-2], x.dtype, x.device)
+        Mw = _interpolation_matrix(W, x.shape[-1], x.dtype, x.device)
+        return Mh @ x @ Mw.T
 
 
 class ResNet18Dilated(nn.Module):
@@ -326,9 +350,27 @@ class PointHead(nn.Module):
 
     def forward(self, local: Tensor, glob: Tensor, obj: Tensor) -> Tensor:
         x = F.relu_(self.first_local(local) + self.first_global(glob).unsqueeze(1))
+        return self.tail(x, obj)
+
+    def tail(self, x: Tensor, obj: Tensor) -> Tensor:
+        """The layers after the first: x (B, N, hidden[0]) after its ReLU -> (B, N, out)."""
         for layer in self.hidden:
             x = F.relu_(layer(x))
         return self.last(x, obj)
+
+
+def heads_forward(heads: tuple[PointHead, ...], local: Tensor, glob: Tensor,
+                  obj: Tensor) -> list[Tensor]:
+    """``[head(local, glob, obj) for head in heads]`` with the heads' first layers, which all
+    read the same ``local`` (B, N, L) and ``glob`` (B, G), as one GEMM of their stacked
+    weights (the same function: one pass over ``local`` instead of one per head, and its
+    gradient comes out summed instead of added up afterwards)."""
+    w = torch.cat([h.first_local.weight for h in heads])
+    b = torch.cat([h.first_local.bias for h in heads])
+    wg = torch.cat([h.first_global.weight for h in heads])
+    x = F.relu_(F.linear(local, w, b) + F.linear(glob, wg).unsqueeze(1))
+    sizes = [h.first_local.out_features for h in heads]
+    return [h.tail(xi, obj) for h, xi in zip(heads, x.split(sizes, dim=-1))]
 
 
 # --------------------------------------------------------------------------------------------
@@ -346,6 +388,9 @@ class REDENet(nn.Module):
             self.cnn = LightCNN(cfg.cnn_widths, cfg.emb_dim)
         else:
             self.cnn = PSPNet18(cfg.cnn_widths, cfg.emb_dim)
+        # channels-last convolutions (weights here, inputs in embed): the layout oneDNN and
+        # cuDNN run fastest, the same function (docs/learning.md, "Training throughput")
+        self.cnn.to(memory_format=torch.channels_last)
         self.feat = DenseFusionFeat(cfg.emb_dim, cfg.point_dims, cfg.fusion_dim, cfg.global_dim)
         K = cfg.num_keypoints
         self.offset_head = PointHead(self.feat.local_dim, cfg.global_dim, cfg.head_dims,
@@ -356,7 +401,8 @@ class REDENet(nn.Module):
     def embed(self, rgb: Tensor, choose: Tensor) -> Tensor:
         """Per-point colour embedding (the refiner's input): rgb (B,3,H,W), choose (B,N) -> (B,N,E)."""
         _check_image(rgb, choose)
-        return sample_pixels(self.cnn(rgb), choose, rgb.shape[-2:])
+        return sample_pixels(self.cnn(rgb.contiguous(memory_format=torch.channels_last)),
+                             choose, rgb.shape[-2:])
 
     def forward(self, rgb: Tensor, points: Tensor, choose: Tensor, obj_index: Tensor) -> dict:
         """Predict keypoint offsets and confidences for each point.
@@ -386,10 +432,11 @@ class REDENet(nn.Module):
         scale = self.cfg.point_scale
         local, glob = self.feat((points - center.unsqueeze(1)) / scale, emb)
         K = self.cfg.num_keypoints
-        offsets = self.offset_head(local, glob, obj).view(B, N, K, 3)
+        offsets, conf = heads_forward((self.offset_head, self.conf_head), local, glob, obj)
+        offsets = offsets.view(B, N, K, 3)
         if scale != 1.0:
             offsets = offsets * scale
-        conf = torch.sigmoid(self.conf_head(local, glob, obj))
+        conf = torch.sigmoid(conf)
         conf = conf / (CONF_EPS + conf.sum(dim=1, keepdim=True))
         return {"offsets": offsets, "conf": conf, "embedding": emb, "center": center}
 

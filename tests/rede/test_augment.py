@@ -112,6 +112,20 @@ def test_color_jitter_identity_and_brightness():
     assert any(s[..., 1:].max() > 50 for s in shifted)   # hue moved away from pure red
 
 
+def test_standard_normal_u16_is_a_reproducible_standard_normal():
+    from scipy import stats
+
+    x = A.standard_normal_u16(np.random.default_rng(0), (200_000,))
+    assert x.dtype == np.float32 and x.shape == (200_000,)
+    assert abs(x.mean()) < 0.01 and x.std() == pytest.approx(1.0, abs=0.01)
+    assert stats.kstest(x, "norm").pvalue > 0.01
+    assert 4.0 < np.abs(x).max() < 4.4           # the outermost bins: +-4.32 sigma
+    np.testing.assert_array_equal(A.standard_normal_u16(np.random.default_rng(5), (3, 4)),
+                                  A.standard_normal_u16(np.random.default_rng(5), (3, 4)))
+    assert not np.array_equal(A.standard_normal_u16(np.random.default_rng(5), (3, 4)),
+                              A.standard_normal_u16(np.random.default_rng(6), (3, 4)))
+
+
 def test_rgb_noise_std():
     img = np.full((100, 100, 3), 128, np.uint8)
     out = A.add_rgb_noise(img, np.random.default_rng(0), 5.0)

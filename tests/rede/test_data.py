@@ -13,11 +13,14 @@ from rede.augment import AugmentConfig
 from rede.core import bop
 from rede.core.config import ConfigError
 from rede.data import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
     BOPPoseDataset,
     DataConfig,
     DataError,
     crop_and_sample,
     extract_roi,
+    normalize_rgb,
     square_box,
     worker_init_fn,
 )
@@ -301,3 +304,14 @@ def test_verify_points_carry_full_resolution_colours_of_mask_pixels():
     assert len(np.unique(P, axis=0)) == 300             # distinct pixels: 400 are there
     with pytest.raises(ConfigError, match="verify_points"):
         DataConfig(verify_points=-1)
+
+
+def test_normalize_rgb_is_the_imagenet_normalisation_channels_first():
+    rng = np.random.default_rng(0)
+    for shape in [(96, 96, 3), (5, 7, 3), (1, 1, 3)]:
+        img = rng.integers(0, 256, shape, dtype=np.uint8)
+        out = normalize_rgb(img)
+        ref = ((img.astype(np.float64) / 255 - IMAGENET_MEAN) / IMAGENET_STD).transpose(2, 0, 1)
+        assert out.shape == (3, *shape[:2]) and out.dtype == np.float32
+        assert out.flags["C_CONTIGUOUS"]
+        np.testing.assert_allclose(out, ref, atol=1e-6)

@@ -5,9 +5,12 @@ from rede.core.config import from_dict, to_dict
 from rede.network import (
     PRESETS,
     NetworkConfig,
+    PointHead,
     REDENet,
     count_parameters,
+    heads_forward,
     sample_pixels,
+    upsample_bilinear,
 )
 
 K = 9
@@ -121,6 +124,40 @@ def test_sample_pixels_exact_at_full_resolution_and_interpolates_strided_maps():
     got = sample_pixels(coarse, pick, (H, W))[0]
     want = torch.stack([u.reshape(-1), v.reshape(-1)], dim=-1).float()
     torch.testing.assert_close(got, want, atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("shape,size", [((2, 3, 12, 12), (24, 24)), ((1, 2, 6, 6), (24, 24)),
+                                        ((2, 1, 5, 7), (13, 9)), ((1, 1, 1, 1), (4, 4))])
+def test_upsample_bilinear_is_f_interpolate_with_its_gradient(shape, size):
+    x = torch.randn(*shape, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(shape[0], shape[1], *size, dtype=torch.float64)
+    out = upsample_bilinear(x, size)
+    ref = torch.nn.functional.interpolate(x, size=size, mode="bilinear", align_corners=False)
+    torch.testing.assert_close(out, ref)
+    g, = torch.autograd.grad((out * w).sum(), x)
+    g_ref, = torch.autograd.grad((ref * w).sum(), x)
+    torch.testing.assert_close(g, g_ref)
+    with torch.autocast("cpu", dtype=torch.bfloat16):    # keeps the input's dtype
+        assert upsample_bilinear(x.detach().bfloat16(), size).dtype == torch.bfloat16
+        assert upsample_bilinear(x.detach().float(), size).dtype == torch.float32
+
+
+def test_heads_forward_is_each_head_with_its_gradient():
+    torch.manual_seed(0)
+    heads = (PointHead(10, 6, (8, 4), 3, 5), PointHead(10, 6, (8, 4), 3, 2))
+    local = torch.randn(2, 7, 10, requires_grad=True)
+    glob = torch.randn(2, 6, requires_grad=True)
+    obj = torch.tensor([2, 0])
+    outs = heads_forward(heads, local, glob, obj)
+    refs = [h(local, glob, obj) for h in heads]
+    params = [local, glob, *[p for h in heads for p in h.parameters()]]
+    w = [torch.randn_like(r) for r in refs]
+    grads = torch.autograd.grad(sum((o * wi).sum() for o, wi in zip(outs, w)), params)
+    grads_ref = torch.autograd.grad(sum((r * wi).sum() for r, wi in zip(refs, w)), params)
+    for o, r in zip(outs, refs):
+        torch.testing.assert_close(o, r)
+    for g, r in zip(grads, grads_ref):
+        torch.testing.assert_close(g, r)
 
 
 def test_config_presets_and_validation():
