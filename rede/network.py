@@ -33,7 +33,13 @@ Choices, documented here once:
 - Per-point layers are ``nn.Linear`` on ``(B, N, C)`` tensors, mathematically the 1x1
   ``conv1d`` of DenseFusion, one GEMM each on the CPU.  The first head layer acting on
   ``cat(local, global)`` is split as ``W_l local + W_g global`` so the global part is computed
-  once per crop instead of once per point (identical function, far fewer FLOPs).
+  once per crop instead of once per point (identical function, far fewer FLOPs).  Both
+  heads' first layers read the same input and run as one GEMM (:func:`heads_forward`).
+- Layout choices that keep the function and cut the CPU training step
+  (docs/learning.md, "Training throughput"): the CNN runs channels-last, the light CNN's
+  coarse scales are upsampled by two interpolation matmuls (:func:`upsample_bilinear`),
+  and the per-point ReLUs are out of place (an in-place ReLU on a ``Linear``'s reshaped
+  output makes autograd copy its gradient back through the view).
 - The global feature is a mean over the points (``AvgPool1d(N)`` in DenseFusion), so ``N``
   may differ between calls.
 - Presets: ``"light"`` (CPU, ~0.6 M parameters, ~0.3 GFLOP per object at 128 px and 500
@@ -315,10 +321,10 @@ class DenseFusionFeat(nn.Module):
         self.local_dim = 2 * p0 + 2 * p1
 
     def forward(self, xyz: Tensor, emb: Tensor) -> tuple[Tensor, Tensor]:
-        g1, c1 = F.relu_(self.geo1(xyz)), F.relu_(self.col1(emb))
-        g2, c2 = F.relu_(self.geo2(g1)), F.relu_(self.col2(c1))
+        g1, c1 = F.relu(self.geo1(xyz)), F.relu(self.col1(emb))
+        g2, c2 = F.relu(self.geo2(g1)), F.relu(self.col2(c1))
         level2 = torch.cat([g2, c2], dim=-1)
-        g = F.relu_(self.fuse2(F.relu_(self.fuse1(level2))))
+        g = F.relu(self.fuse2(F.relu(self.fuse1(level2))))
         return torch.cat([g1, c1, level2], dim=-1), g.mean(dim=1)
 
 
@@ -349,13 +355,13 @@ class PointHead(nn.Module):
         self.last = PerObjectLinear(n_objects, hidden[-1], c_out)
 
     def forward(self, local: Tensor, glob: Tensor, obj: Tensor) -> Tensor:
-        x = F.relu_(self.first_local(local) + self.first_global(glob).unsqueeze(1))
+        x = F.relu(self.first_local(local) + self.first_global(glob).unsqueeze(1))
         return self.tail(x, obj)
 
     def tail(self, x: Tensor, obj: Tensor) -> Tensor:
         """The layers after the first: x (B, N, hidden[0]) after its ReLU -> (B, N, out)."""
         for layer in self.hidden:
-            x = F.relu_(layer(x))
+            x = F.relu(layer(x))
         return self.last(x, obj)
 
 
@@ -368,7 +374,7 @@ def heads_forward(heads: tuple[PointHead, ...], local: Tensor, glob: Tensor,
     w = torch.cat([h.first_local.weight for h in heads])
     b = torch.cat([h.first_local.bias for h in heads])
     wg = torch.cat([h.first_global.weight for h in heads])
-    x = F.relu_(F.linear(local, w, b) + F.linear(glob, wg).unsqueeze(1))
+    x = F.relu(F.linear(local, w, b) + F.linear(glob, wg).unsqueeze(1))
     sizes = [h.first_local.out_features for h in heads]
     return [h.tail(xi, obj) for h, xi in zip(heads, x.split(sizes, dim=-1))]
 
