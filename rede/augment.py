@@ -92,16 +92,20 @@ _NORMAL_QUANTILES: np.ndarray | None = None
 def standard_normal_u16(rng: np.random.Generator, shape) -> np.ndarray:
     """``shape`` float32 draws of a standard normal by inverse transform sampling: the
     quantiles of 2^16 equal-probability bins (``ndtri((i + 0.5) / 2^16)``), indexed by
-    uniform 16-bit integers.  About 3x faster than ``Generator.standard_normal`` (the
-    training crops' RGB noise was a quarter of a sample's CPU time); the distribution is
-    truncated at +-4.3 sigma and quantised to 2^16 levels, far below one grey level at any
-    noise level that keeps an image readable."""
+    uniform 16-bit integers, four from each raw 64-bit draw of ``rng``'s bit generator.
+
+    Several times faster than ``Generator.standard_normal``, whose draws were a large part
+    of a training crop's CPU time (docs/learning.md, "Training throughput").  The
+    distribution is truncated at +-4.3 sigma and quantised to 2^16 levels, far below one
+    grey level at any noise level that keeps an image readable."""
     global _NORMAL_QUANTILES
     if _NORMAL_QUANTILES is None:
         from scipy.special import ndtri
 
         _NORMAL_QUANTILES = ndtri((np.arange(1 << 16) + 0.5) / (1 << 16)).astype(np.float32)
-    return _NORMAL_QUANTILES.take(rng.integers(0, 1 << 16, shape, dtype=np.uint16))
+    n = int(np.prod(shape))
+    bits = rng.bit_generator.random_raw((n + 3) // 4).view(np.uint16)[:n]   # 4 per 64-bit draw
+    return _NORMAL_QUANTILES.take(bits).reshape(shape)
 
 
 def add_rgb_noise(rgb: np.ndarray, rng: np.random.Generator, std: float) -> np.ndarray:
