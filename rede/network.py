@@ -179,10 +179,12 @@ class LightCNN(nn.Module):
 def _interpolation_matrix(n_out: int, n_in: int, dtype: torch.dtype,
                           device: torch.device) -> Tensor:
     """(n_out, n_in): 1-D linear interpolation (``align_corners=False``) as a matrix, the
-    response of ``F.interpolate`` to each unit impulse."""
-    eye = torch.eye(n_in, dtype=torch.float64, device=device).unsqueeze(0)   # n_in channels
-    return F.interpolate(eye, size=n_out, mode="linear",
-                         align_corners=False)[0].T.to(dtype).contiguous()
+    response of ``F.interpolate`` to each unit impulse.  Built outside inference mode and
+    without gradient, so that the cached matrix serves training after an inference call."""
+    with torch.inference_mode(False), torch.no_grad():
+        eye = torch.eye(n_in, dtype=torch.float64, device=device).unsqueeze(0)  # n_in channels
+        return F.interpolate(eye, size=n_out, mode="linear",
+                             align_corners=False)[0].T.to(dtype).contiguous()
 
 
 def upsample_bilinear(x: Tensor, size: tuple[int, int]) -> Tensor:

@@ -137,6 +137,11 @@ def test_upsample_bilinear_is_f_interpolate_with_its_gradient(shape, size):
     g, = torch.autograd.grad((out * w).sum(), x)
     g_ref, = torch.autograd.grad((ref * w).sum(), x)
     torch.testing.assert_close(g, g_ref)
+    with torch.inference_mode():                         # its cached matrices then train
+        upsample_bilinear(torch.randn(1, 1, 3, 5, dtype=torch.float64), (7, 11))
+    y = torch.randn(1, 1, 3, 5, dtype=torch.float64, requires_grad=True)
+    upsample_bilinear(y, (7, 11)).sum().backward()
+    assert y.grad is not None
     with torch.autocast("cpu", dtype=torch.bfloat16):    # keeps the input's dtype
         assert upsample_bilinear(x.detach().bfloat16(), size).dtype == torch.bfloat16
         assert upsample_bilinear(x.detach().float(), size).dtype == torch.float32
