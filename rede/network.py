@@ -33,10 +33,15 @@ Choices, documented here once:
 - Per-point layers are ``nn.Linear`` on ``(B, N, C)`` tensors, mathematically the 1x1
   ``conv1d`` of DenseFusion, one GEMM each on the CPU.  The first head layer acting on
   ``cat(local, global)`` is split as ``W_l local + W_g global`` so the global part is computed
-  once per crop instead of once per point (identical function, far fewer FLOPs).  Both
-  heads' first layers read the same input and run as one GEMM (:func:`heads_forward`).
+  once per crop instead of once per point (identical function, far fewer FLOPs).  The two
+  heads' first layers stay two GEMMs: stacked into one, the confidence head's would get a
+  zero gradient instead of none in steps that do not train it, and Adam would then move
+  its state (a learning-rate spike when the pose loss starts).
 - Layout choices that keep the function and cut the CPU training step
-  (docs/learning.md, "Training throughput"): the CNN runs channels-last, the light CNN's
+  (docs/learning.md, "Training throughput"): the CNN runs channels-last (its input; the
+  weights stay contiguous: a foreach or fused Adam step pairs a parameter's elements with
+  its state's by memory order, so a checkpoint's contiguous state on channels-last weights
+  would update the wrong elements), the light CNN's
   coarse scales are upsampled by two interpolation matmuls (:func:`upsample_bilinear`),
   and the per-point ReLUs are out of place (an in-place ReLU on a ``Linear``'s reshaped
   output makes autograd copy its gradient back through the view).
@@ -358,27 +363,9 @@ class PointHead(nn.Module):
 
     def forward(self, local: Tensor, glob: Tensor, obj: Tensor) -> Tensor:
         x = F.relu(self.first_local(local) + self.first_global(glob).unsqueeze(1))
-        return self.tail(x, obj)
-
-    def tail(self, x: Tensor, obj: Tensor) -> Tensor:
-        """The layers after the first: x (B, N, hidden[0]) after its ReLU -> (B, N, out)."""
         for layer in self.hidden:
             x = F.relu(layer(x))
         return self.last(x, obj)
-
-
-def heads_forward(heads: tuple[PointHead, ...], local: Tensor, glob: Tensor,
-                  obj: Tensor) -> list[Tensor]:
-    """``[head(local, glob, obj) for head in heads]`` with the heads' first layers, which all
-    read the same ``local`` (B, N, L) and ``glob`` (B, G), as one GEMM of their stacked
-    weights (the same function: one pass over ``local`` instead of one per head, and its
-    gradient comes out summed instead of added up afterwards)."""
-    w = torch.cat([h.first_local.weight for h in heads])
-    b = torch.cat([h.first_local.bias for h in heads])
-    wg = torch.cat([h.first_global.weight for h in heads])
-    x = F.relu(F.linear(local, w, b) + F.linear(glob, wg).unsqueeze(1))
-    sizes = [h.first_local.out_features for h in heads]
-    return [h.tail(xi, obj) for h, xi in zip(heads, x.split(sizes, dim=-1))]
 
 
 # --------------------------------------------------------------------------------------------
@@ -396,9 +383,6 @@ class REDENet(nn.Module):
             self.cnn = LightCNN(cfg.cnn_widths, cfg.emb_dim)
         else:
             self.cnn = PSPNet18(cfg.cnn_widths, cfg.emb_dim)
-        # channels-last convolutions (weights here, inputs in embed): the layout oneDNN and
-        # cuDNN run fastest, the same function (docs/learning.md, "Training throughput")
-        self.cnn.to(memory_format=torch.channels_last)
         self.feat = DenseFusionFeat(cfg.emb_dim, cfg.point_dims, cfg.fusion_dim, cfg.global_dim)
         K = cfg.num_keypoints
         self.offset_head = PointHead(self.feat.local_dim, cfg.global_dim, cfg.head_dims,
@@ -409,6 +393,9 @@ class REDENet(nn.Module):
     def embed(self, rgb: Tensor, choose: Tensor) -> Tensor:
         """Per-point colour embedding (the refiner's input): rgb (B,3,H,W), choose (B,N) -> (B,N,E)."""
         _check_image(rgb, choose)
+        # a channels-last input makes the convolutions run channels-last (oneDNN's and
+        # cuDNN's fast layout), the same function; the weights keep the default layout, so
+        # that optimiser states saved before load into matching strides
         return sample_pixels(self.cnn(rgb.contiguous(memory_format=torch.channels_last)),
                              choose, rgb.shape[-2:])
 
@@ -440,11 +427,10 @@ class REDENet(nn.Module):
         scale = self.cfg.point_scale
         local, glob = self.feat((points - center.unsqueeze(1)) / scale, emb)
         K = self.cfg.num_keypoints
-        offsets, conf = heads_forward((self.offset_head, self.conf_head), local, glob, obj)
-        offsets = offsets.view(B, N, K, 3)
+        offsets = self.offset_head(local, glob, obj).view(B, N, K, 3)
         if scale != 1.0:
             offsets = offsets * scale
-        conf = torch.sigmoid(conf)
+        conf = torch.sigmoid(self.conf_head(local, glob, obj))
         conf = conf / (CONF_EPS + conf.sum(dim=1, keepdim=True))
         return {"offsets": offsets, "conf": conf, "embedding": emb, "center": center}
 

@@ -5,10 +5,8 @@ from rede.core.config import from_dict, to_dict
 from rede.network import (
     PRESETS,
     NetworkConfig,
-    PointHead,
     REDENet,
     count_parameters,
-    heads_forward,
     sample_pixels,
     upsample_bilinear,
 )
@@ -147,22 +145,20 @@ def test_upsample_bilinear_is_f_interpolate_with_its_gradient(shape, size):
         assert upsample_bilinear(x.detach().float(), size).dtype == torch.float32
 
 
-def test_heads_forward_is_each_head_with_its_gradient():
+def test_an_unused_head_gets_no_gradient():
+    """Steps that train the offsets only (no confidence or pose loss) leave the confidence
+    head without gradient (None, not zeros), so that Adam does not step its state."""
     torch.manual_seed(0)
-    heads = (PointHead(10, 6, (8, 4), 3, 5), PointHead(10, 6, (8, 4), 3, 2))
-    local = torch.randn(2, 7, 10, requires_grad=True)
-    glob = torch.randn(2, 6, requires_grad=True)
-    obj = torch.tensor([2, 0])
-    outs = heads_forward(heads, local, glob, obj)
-    refs = [h(local, glob, obj) for h in heads]
-    params = [local, glob, *[p for h in heads for p in h.parameters()]]
-    w = [torch.randn_like(r) for r in refs]
-    grads = torch.autograd.grad(sum((o * wi).sum() for o, wi in zip(outs, w)), params)
-    grads_ref = torch.autograd.grad(sum((r * wi).sum() for r, wi in zip(refs, w)), params)
-    for o, r in zip(outs, refs):
-        torch.testing.assert_close(o, r)
-    for g, r in zip(grads, grads_ref):
-        torch.testing.assert_close(g, r)
+    net = REDENet(NetworkConfig(preset="light", n_objects=2, num_keypoints=K))
+    net(*_inputs(2, 50, 64, 2))["offsets"].square().sum().backward()
+    assert all(p.grad is None for p in net.conf_head.parameters())
+    assert all(p.grad is not None for p in net.offset_head.parameters())
+
+
+def test_weights_keep_the_default_layout():
+    """Optimiser states from checkpoints made before must match the weights' strides."""
+    net = REDENet(NetworkConfig(preset="light", n_objects=2, num_keypoints=K))
+    assert all(p.is_contiguous() for p in net.parameters())
 
 
 def test_config_presets_and_validation():
