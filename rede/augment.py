@@ -95,7 +95,7 @@ def standard_normal_u16(rng: np.random.Generator, shape) -> np.ndarray:
     uniform 16-bit integers, four from each raw 64-bit draw of ``rng``'s bit generator.
 
     Several times faster than ``Generator.standard_normal``, whose draws were a large part
-    of a training crop's CPU time (docs/learning.md, "Training throughput").  The
+    of a training crop's CPU time (docs/learning.md, "The step's CPU cut further").  The
     distribution is truncated at +-4.3 sigma and quantised to 2^16 levels, far below one
     grey level at any noise level that keeps an image readable."""
     global _NORMAL_QUANTILES

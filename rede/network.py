@@ -38,13 +38,15 @@ Choices, documented here once:
   zero gradient instead of none in steps that do not train it, and Adam would then move
   its state (a learning-rate spike when the pose loss starts).
 - Layout choices that keep the function and cut the CPU training step
-  (docs/learning.md, "Training throughput"): the CNN runs channels-last (its input; the
-  weights stay contiguous: a foreach or fused Adam step pairs a parameter's elements with
-  its state's by memory order, so a checkpoint's contiguous state on channels-last weights
-  would update the wrong elements), the light CNN's
-  coarse scales are upsampled by two interpolation matmuls (:func:`upsample_bilinear`),
-  and the per-point ReLUs are out of place (an in-place ReLU on a ``Linear``'s reshaped
-  output makes autograd copy its gradient back through the view).
+  (docs/learning.md, "The step's CPU cut further"):
+  - the CNN runs channels-last through its input only.  The weights stay contiguous: a
+    foreach or fused Adam step pairs a parameter's elements with its state's in memory
+    order, so a checkpoint's contiguous state on channels-last weights would update the
+    wrong elements;
+  - the light CNN's coarse scales are upsampled by two interpolation matmuls
+    (:func:`upsample_bilinear`);
+  - the per-point ReLUs are out of place: an in-place ReLU on a ``Linear``'s reshaped
+    output makes autograd copy its gradient back through the view.
 - The global feature is a mean over the points (``AvgPool1d(N)`` in DenseFusion), so ``N``
   may differ between calls.
 - Presets: ``"light"`` (CPU, ~0.6 M parameters, ~0.3 GFLOP per object at 128 px and 500
@@ -198,7 +200,7 @@ def upsample_bilinear(x: Tensor, size: tuple[int, int]) -> Tensor:
 
     The same function (bilinear weights are products of the two 1-D ones), in ``x``'s dtype
     as ``F.interpolate`` keeps it; its backward is two GEMMs instead of the CPU's
-    ``upsample_bilinear2d_backward`` loop (docs/learning.md, "Training throughput")."""
+    ``upsample_bilinear2d_backward`` loop (docs/learning.md, "The step's CPU cut further")."""
     H, W = int(size[0]), int(size[1])
     with torch.autocast(x.device.type, enabled=False):
         Mh = _interpolation_matrix(H, x.shape[-2], x.dtype, x.device)
