@@ -13,6 +13,7 @@ Every function takes an explicit ``np.random.Generator`` and returns new arrays.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import cv2
@@ -86,7 +87,12 @@ def color_jitter(rgb: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) 
     return out
 
 
-_NORMAL_QUANTILES: np.ndarray | None = None
+@functools.lru_cache(maxsize=1)
+def _normal_quantiles() -> np.ndarray:
+    """(2^16,) float32: the standard normal's quantiles at ``(i + 0.5) / 2^16``."""
+    from scipy.special import ndtri
+
+    return ndtri((np.arange(1 << 16) + 0.5) / (1 << 16)).astype(np.float32)
 
 
 def standard_normal_u16(rng: np.random.Generator, shape) -> np.ndarray:
@@ -98,14 +104,9 @@ def standard_normal_u16(rng: np.random.Generator, shape) -> np.ndarray:
     of a training crop's CPU time (docs/learning.md, "The step's CPU cut further").  The
     distribution is truncated at +-4.3 sigma and quantised to 2^16 levels, far below one
     grey level at any noise level that keeps an image readable."""
-    global _NORMAL_QUANTILES
-    if _NORMAL_QUANTILES is None:
-        from scipy.special import ndtri
-
-        _NORMAL_QUANTILES = ndtri((np.arange(1 << 16) + 0.5) / (1 << 16)).astype(np.float32)
     n = int(np.prod(shape))
     bits = rng.bit_generator.random_raw((n + 3) // 4).view(np.uint16)[:n]   # 4 per 64-bit draw
-    return _NORMAL_QUANTILES.take(bits).reshape(shape)
+    return _normal_quantiles().take(bits).reshape(shape)
 
 
 def add_rgb_noise(rgb: np.ndarray, rng: np.random.Generator, std: float) -> np.ndarray:

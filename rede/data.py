@@ -171,7 +171,7 @@ _NORMALIZE = np.concatenate([np.diag(1.0 / (255.0 * IMAGENET_STD.astype(np.float
 def normalize_rgb(rgb: np.ndarray) -> np.ndarray:
     """(S, S, 3) uint8 -> (3, S, S) float32, ImageNet mean/std normalised (one
     ``cv2.transform`` pass, much cheaper than numpy broadcasting on a training crop)."""
-    x = cv2.transform(np.ascontiguousarray(rgb, np.uint8).astype(np.float32), _NORMALIZE)
+    x = cv2.transform(np.ascontiguousarray(rgb, np.float32), _NORMALIZE)
     return np.ascontiguousarray(x.reshape(rgb.shape).transpose(2, 0, 1))
 
 
