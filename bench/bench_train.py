@@ -66,6 +66,12 @@ def epoch_rate(run: Path) -> float:
     return int(rows[0]["step"]) * batch_size / float(rows[0]["seconds"])
 
 
+def per_round_ratios(rates: list[float], ref: list[float]) -> list[float]:
+    """Each round's rate over the reference arm's rate in the same round: the arms of one
+    round run minutes apart, so this pairs away the machine's slow and fast spells."""
+    return [x / r for x, r in zip(rates, ref)]
+
+
 def run_arm(code: Path, config: Path, data: Path, split: str, steps: int, processes: int,
             extra: list[str], out: Path, pose_loss: bool) -> float:
     """One timed ``rede train`` run of the package at ``code`` (``processes > 1``: under
@@ -137,16 +143,21 @@ def main(argv=None) -> int:
     ref_name = "decoding frames" if "decoding frames" in names and not a.baseline_rev \
         else names[0]
     ref = statistics.median(rates[ref_name])
-    print(f"\nmedian of {a.rounds} rounds, {a.steps} steps, the loop alone:")
+    print(f"\nmedian of {a.rounds} rounds, {a.steps} steps, the loop alone; the ratio of "
+          f"medians, and the median of the per-round ratios (an arm against {ref_name} of "
+          f"the same round, a minute apart):")
     for name, _, n, extra in arms:
         med = statistics.median(rates[name])
-        print(f"{name:30s}: {med:6.1f} samples/s  {med / ref:4.2f}x {ref_name}  "
-              f"(rounds: {', '.join(f'{x:.1f}' for x in rates[name])}; {n} process(es), "
-              f"{' '.join(extra)})")
+        paired = statistics.median(per_round_ratios(rates[name], rates[ref_name]))
+        print(f"{name:30s}: {med:6.1f} samples/s  {med / ref:4.2f}x {ref_name}, per round "
+              f"{paired:4.2f}x  (rounds: {', '.join(f'{x:.1f}' for x in rates[name])}; "
+              f"{n} process(es), {' '.join(extra)})")
     if a.json:
-        a.json.write_text(json.dumps({"steps": a.steps, "rounds": a.rounds,
-                                      "baseline_rev": a.baseline_rev, "pose_loss": a.pose_loss,
-                                      "rates": rates}, indent=1))
+        from rede.core.atomic import atomic_write_text
+
+        atomic_write_text(a.json, json.dumps({
+            "steps": a.steps, "rounds": a.rounds, "baseline_rev": a.baseline_rev,
+            "pose_loss": a.pose_loss, "reference": ref_name, "rates": rates}, indent=1))
     return 0
 
 

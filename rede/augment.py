@@ -81,10 +81,18 @@ def color_jitter(rgb: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) 
     if cfg.hue > 0:
         shift = int(round(rng.uniform(-cfg.hue, cfg.hue) * 180))  # OpenCV hue: 0..179
         if shift:
-            hsv = cv2.cvtColor(out, cv2.COLOR_RGB2HSV)
-            hsv[..., 0] = ((hsv[..., 0].astype(np.int16) + shift) % 180).astype(np.uint8)
+            hsv = cv2.LUT(cv2.cvtColor(out, cv2.COLOR_RGB2HSV), _hue_shift_table(shift % 180))
             out = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
     return out
+
+
+@functools.lru_cache(maxsize=180)
+def _hue_shift_table(shift: int) -> np.ndarray:
+    """(1, 256, 3) uint8 ``cv2.LUT`` table of an 8-bit HSV image: hue ``h -> (h + shift) %
+    180`` (OpenCV's hue runs over 0..179), saturation and value unchanged."""
+    table = np.tile(np.arange(256, dtype=np.uint8)[:, None], (1, 3))
+    table[:180, 0] = (np.arange(180) + shift) % 180
+    return table.reshape(1, 256, 3)
 
 
 @functools.lru_cache(maxsize=1)
@@ -109,13 +117,34 @@ def standard_normal_u16(rng: np.random.Generator, shape) -> np.ndarray:
     return _normal_quantiles().take(bits).reshape(shape)
 
 
+@functools.lru_cache(maxsize=8)
+def _rounded_noise(std: float) -> np.ndarray:
+    """(2^16,) ``round(std * q)`` for the quantiles ``q`` of :func:`standard_normal_u16`:
+    the noise in grey levels, as uint8 biased by +128 where it fits (std up to about 29),
+    else int16."""
+    table = np.round(_normal_quantiles() * np.float32(std)).astype(np.int16)
+    if table.min() >= -128 and table.max() <= 127:
+        return (table + 128).astype(np.uint8)
+    return table
+
+
 def add_rgb_noise(rgb: np.ndarray, rng: np.random.Generator, std: float) -> np.ndarray:
     """(H, W, 3) uint8 + N(0, std^2) per channel (:func:`standard_normal_u16`), clipped and
-    rounded -> (H, W, 3) uint8."""
+    rounded -> (H, W, 3) uint8.
+
+    ``x`` is whole, so ``round(clip(x + n)) = clip(x + round(n))``: the noise is looked up
+    already rounded (:func:`_rounded_noise`, indexed by the same 16-bit draws) and added in
+    one saturating OpenCV pass."""
     if std <= 0:
-        return rgb.copy()
-    noise = standard_normal_u16(rng, rgb.shape) * np.float32(std)
-    return np.clip(rgb.astype(np.float32) + noise, 0, 255).round().astype(np.uint8)
+        return np.array(rgb, np.uint8, copy=True)
+    rgb = np.ascontiguousarray(rgb, np.uint8)
+    n = rgb.size
+    bits = rng.bit_generator.random_raw((n + 3) // 4).view(np.uint16)[:n]  # standard_normal_u16's
+    noise = _rounded_noise(float(std)).take(bits).reshape(rgb.shape)
+    if noise.dtype == np.uint8:                  # x + (n + 128) - 128, saturated once
+        return cv2.addWeighted(rgb, 1.0, noise, 1.0, -128.0, dtype=cv2.CV_8U)
+    noisy = np.add(rgb, noise, dtype=np.int16)
+    return np.clip(noisy, 0, 255, out=noisy).astype(np.uint8)
 
 
 def augment_photometric(rgb: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:

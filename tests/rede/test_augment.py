@@ -133,6 +133,34 @@ def test_rgb_noise_std():
     np.testing.assert_array_equal(A.add_rgb_noise(img, np.random.default_rng(0), 0.0), img)
 
 
+
+@pytest.mark.parametrize("std", [3.0, 12.0, 40.0])   # 40: the int16 table
+def test_rgb_noise_is_the_rounded_clipped_sum_of_the_u16_normal(std):
+    img = np.random.default_rng(1).integers(0, 256, (64, 48, 3)).astype(np.uint8)
+    img[:8] = 0                                  # saturation at both ends
+    img[8:16] = 255
+    out = A.add_rgb_noise(img, np.random.default_rng(7), std)
+    noise = A.standard_normal_u16(np.random.default_rng(7), img.shape) * np.float32(std)
+    want = np.clip(img.astype(np.float32) + noise, 0, 255).round().astype(np.uint8)
+    assert out.dtype == np.uint8 and out.shape == img.shape
+    np.testing.assert_array_equal(out, want)
+    assert (out[:8] == 0).mean() > 0.4 and (out[8:16] == 255).mean() > 0.4
+    # the same draws as standard_normal_u16: what the generator gives next is unchanged
+    r1, r2 = np.random.default_rng(3), np.random.default_rng(3)
+    A.add_rgb_noise(img, r1, std)
+    A.standard_normal_u16(r2, img.shape)
+    assert r1.integers(1 << 30) == r2.integers(1 << 30)
+
+
+def test_hue_shift_table_is_a_modular_shift_of_the_hue_only():
+    hsv = np.random.default_rng(2).integers(0, 256, (20, 30, 3)).astype(np.uint8)
+    hsv[..., 0] %= 180
+    for shift in (1, 5, 175, 179):
+        out = cv2.LUT(hsv, A._hue_shift_table(shift))
+        np.testing.assert_array_equal(out[..., 0], (hsv[..., 0].astype(int) + shift) % 180)
+        np.testing.assert_array_equal(out[..., 1:], hsv[..., 1:])
+
+
 # --------------------------------------------------------------------------- geometric
 def test_depth_noise_only_on_valid_pixels():
     _, depth, _ = _rgbd()
