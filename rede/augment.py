@@ -175,13 +175,13 @@ def random_texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     kind = int(rng.integers(3))
     if kind == 0:
         base = rng.uniform(0, 255, 3).astype(np.float32)
-        tex = base + rng.standard_normal((h, w, 3), np.float32) * np.float32(rng.uniform(0, 20))
-    elif kind == 1:
-        c0, c1 = rng.uniform(0, 255, (2, 3)).astype(np.float32)
+        tex = base + standard_normal_u16(rng, (h, w, 3)) * np.float32(rng.uniform(0, 20))
+    elif kind == 1:            # the band index of each pixel picks one of the two colours
+        colours = np.clip(rng.uniform(0, 255, (2, 3)).astype(np.float32), 0, 255).astype(np.uint8)
         theta, period = rng.uniform(0, np.pi), rng.uniform(3, 12)
-        v, u = np.mgrid[0:h, 0:w].astype(np.float32)
-        band = ((u * np.cos(theta) + v * np.sin(theta)) // period % 2).astype(np.float32)[..., None]
-        tex = c0 * (1 - band) + c1 * band
+        along = (np.arange(w, dtype=np.float32) * np.cos(theta))[None] \
+            + (np.arange(h, dtype=np.float32) * np.sin(theta))[:, None]     # (h, w)
+        return colours.take(np.floor(along * (1.0 / period)).astype(np.intp) & 1, axis=0)
     else:
         g = int(rng.integers(2, 7))
         low = rng.uniform(0, 255, (g, g, 3)).astype(np.float32)
@@ -229,20 +229,20 @@ def paste_occluders(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray,
         if hidden > budget:
             continue
         budget -= hidden
-        rgb[box][o] = random_texture(rng, bh, bw)[o]
-        mask[box][o] = False
+        # (masked copies of whole boxes: cheaper than boolean indexing at these sizes)
+        np.copyto(rgb[box], random_texture(rng, bh, bw), where=o[..., None])
+        mask[box] &= ~o
+        d = depth[box]
         if len(obj_z) == 0 or rng.random() < cfg.occluder_invalid_prob:
-            depth[box][o] = 0.0
+            np.copyto(d, 0.0, where=o)
             continue
         # a slanted plane in front of every object point it covers (by at least offset / 2)
-        under = depth[box][o & mask0[box]]
-        under = under[valid_depth(under)]
+        under = np.min(d, where=o & mask0[box] & valid_depth(d), initial=np.inf)
         offset = rng.uniform(*cfg.occluder_depth_offset)
-        z0 = (under.min() if len(under) else obj_z.min()) - offset
+        z0 = (under if np.isfinite(under) else obj_z.min()) - offset
         gu, gv = rng.uniform(-0.5, 0.5, 2) * offset / max(bw, bh)
-        v, u = np.nonzero(o)
-        z = z0 + gu * (u - bw / 2) + gv * (v - bh / 2)
-        depth[box][o] = np.where(z > 0.01, z, 0.0).astype(np.float32)
+        z = (z0 + gu * (np.arange(bw) - bw / 2))[None] + gv * (np.arange(bh) - bh / 2)[:, None]
+        np.copyto(d, np.where(z > 0.01, z, 0.0).astype(np.float32), where=o)
     return rgb, depth, mask
 
 

@@ -172,6 +172,21 @@ def test_depth_noise_only_on_valid_pixels():
     assert diff.std() == pytest.approx(0.002, rel=0.1) and abs(diff.mean()) < 2e-4
 
 
+def test_random_textures_of_each_kind():
+    kinds = {}
+    for seed in range(60):
+        kind = int(np.random.default_rng(seed).integers(3))    # random_texture's first draw
+        tex = A.random_texture(np.random.default_rng(seed), 37, 53)
+        assert tex.dtype == np.uint8 and tex.shape == (37, 53, 3)
+        kinds.setdefault(kind, []).append(tex)
+    assert set(kinds) == {0, 1, 2}
+    for tex in kinds[0]:                          # a solid colour with pixel noise
+        assert len(np.unique(tex.reshape(-1, 3), axis=0)) > 50
+    for tex in kinds[1]:                          # stripes of two colours
+        colours, count = np.unique(tex.reshape(-1, 3), axis=0, return_counts=True)
+        assert len(colours) <= 2 and (len(colours) == 1 or count.min() > 37)
+
+
 def test_occluders_hide_part_of_the_object_consistently():
     rgb, depth, mask = _rgbd()
     cfg = A.AugmentConfig(max_occluders=2, occluder_invalid_prob=0.0)
