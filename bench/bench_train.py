@@ -23,7 +23,8 @@ the target was set on"):
 
 The arms run interleaved, ``--rounds`` times, so that a slow minute of the machine does not
 fall on one arm only; the median of each arm's rounds is reported, with its ratio to the
-baseline (target: at least 3x).  ``--pose-loss`` times the DOE pose loss from the first step,
+baseline and the median of its per-round ratios (each round's rate over the baseline's in
+the same round; target: at least 3x).  ``--pose-loss`` times the DOE pose loss from the first step,
 and adds each crop-cache arm again with the pose loss's residuals read from distance fields
 (``distance_field: 64``) instead of k-d-tree queries.
 """
