@@ -112,9 +112,13 @@ def standard_normal_u16(rng: np.random.Generator, shape) -> np.ndarray:
     of a training crop's CPU time (docs/learning.md, "The step's CPU cut further").  The
     distribution is truncated at +-4.3 sigma and quantised to 2^16 levels, far below one
     grey level at any noise level that keeps an image readable."""
-    n = int(np.prod(shape))
-    bits = rng.bit_generator.random_raw((n + 3) // 4).view(np.uint16)[:n]   # 4 per 64-bit draw
-    return _normal_quantiles().take(bits).reshape(shape)
+    return _normal_quantiles().take(_uniform_u16(rng, int(np.prod(shape)))).reshape(shape)
+
+
+def _uniform_u16(rng: np.random.Generator, n: int) -> np.ndarray:
+    """(n,) uniform uint16 draws, four from each raw 64-bit draw of ``rng``'s bit generator
+    (the indices of :func:`standard_normal_u16` and :func:`add_rgb_noise`)."""
+    return rng.bit_generator.random_raw((n + 3) // 4).view(np.uint16)[:n]
 
 
 @functools.lru_cache(maxsize=8)
@@ -138,9 +142,7 @@ def add_rgb_noise(rgb: np.ndarray, rng: np.random.Generator, std: float) -> np.n
     if std <= 0:
         return np.array(rgb, np.uint8, copy=True)
     rgb = np.ascontiguousarray(rgb, np.uint8)
-    n = rgb.size
-    bits = rng.bit_generator.random_raw((n + 3) // 4).view(np.uint16)[:n]  # standard_normal_u16's
-    noise = _rounded_noise(float(std)).take(bits).reshape(rgb.shape)
+    noise = _rounded_noise(float(std)).take(_uniform_u16(rng, rgb.size)).reshape(rgb.shape)
     if noise.dtype == np.uint8:                  # x + (n + 128) - 128, saturated once
         return cv2.addWeighted(rgb, 1.0, noise, 1.0, -128.0, dtype=cv2.CV_8U)
     noisy = np.add(rgb, noise, dtype=np.int16)
@@ -177,7 +179,7 @@ def random_texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
         base = rng.uniform(0, 255, 3).astype(np.float32)
         tex = base + standard_normal_u16(rng, (h, w, 3)) * np.float32(rng.uniform(0, 20))
     elif kind == 1:            # the band index of each pixel picks one of the two colours
-        colours = np.clip(rng.uniform(0, 255, (2, 3)).astype(np.float32), 0, 255).astype(np.uint8)
+        colours = rng.uniform(0, 255, (2, 3)).astype(np.float32).astype(np.uint8)
         theta, period = rng.uniform(0, np.pi), rng.uniform(3, 12)
         along = (np.arange(w, dtype=np.float32) * np.cos(theta))[None] \
             + (np.arange(h, dtype=np.float32) * np.sin(theta))[:, None]     # (h, w)

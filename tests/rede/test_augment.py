@@ -133,7 +133,6 @@ def test_rgb_noise_std():
     np.testing.assert_array_equal(A.add_rgb_noise(img, np.random.default_rng(0), 0.0), img)
 
 
-
 @pytest.mark.parametrize("std", [3.0, 12.0, 40.0])   # 40: the int16 table
 def test_rgb_noise_is_the_rounded_clipped_sum_of_the_u16_normal(std):
     img = np.random.default_rng(1).integers(0, 256, (64, 48, 3)).astype(np.uint8)
