@@ -283,14 +283,6 @@ def sample_cached_crop(crop, cfg: DataConfig, rng: np.random.Generator,
             "box": np.asarray(crop.box, np.int64), "n_valid": n_valid}
 
 
-def keypoint_targets(points: np.ndarray, R: np.ndarray, t: np.ndarray,
-                     keypoints: np.ndarray) -> np.ndarray:
-    """Per-point offsets to the posed keypoints: points (N, 3), R (3, 3), t (3,), keypoints
-    (K, 3) model frame -> (N, K, 3) float32, ``(R kp + t) - point``."""
-    kp_cam = np.asarray(keypoints, np.float64) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64)
-    return (kp_cam[None] - np.asarray(points, np.float64)[:, None]).astype(np.float32)
-
-
 # --------------------------------------------------------------------------- frame sources
 @dataclass
 class AnnotatedFrame:
@@ -380,10 +372,11 @@ class PoseDataset(Dataset):
 
     Item keys: ``rgb`` (3, S, S) float32, ``points`` (N, 3) float32 camera metres, ``choose``
     (N,) int64, ``R`` (3, 3), ``t`` (3,) float32 (camera from model), ``model_points``
-    (M, 3), ``keypoints`` (K, 3) float32 model frame, ``kp_targets`` (N, K, 3) float32,
-    ``obj_id``, ``obj_index`` int64, ``symmetric`` bool, ``diameter`` float32, ``frame`` (3,)
-    int64 (scene_id, im_id, gt_id), ``K`` (3, 3) float32, ``box`` (4,) int64, ``depth_roi`` (S, S)
-    float32, ``depth_box`` (4,) int64, ``n_valid`` int64.
+    (M, 3), ``keypoints`` (K, 3) float32 model frame, ``obj_id``, ``obj_index`` int64,
+    ``symmetric`` bool, ``diameter`` float32, ``frame`` (3,) int64 (scene_id, im_id, gt_id),
+    ``K`` (3, 3) float32, ``box`` (4,) int64, ``depth_roi`` (S, S) float32, ``depth_box``
+    (4,) int64, ``n_valid`` int64.  The offset targets are not an item key: training takes
+    them from the batch (:func:`rede.loss.keypoint_offsets`).
 
     An item whose sample is unusable (too few valid points after masking / augmentation) is
     redrawn, then replaced by a random other item (deterministically); :class:`DataError`
@@ -398,6 +391,7 @@ class PoseDataset(Dataset):
         # in shared memory, so that persistent data-loader workers see set_epoch
         self._epoch = torch.zeros(1, dtype=torch.int64).share_memory_()
         self.crops = None
+        self._per_object: dict[int, dict] = {}
         missing = sorted({source.obj_id(i) for i in range(len(source))} - set(objects))
         if missing:
             raise DataError(f"{name}: objects {missing} have no model")
@@ -467,27 +461,35 @@ class PoseDataset(Dataset):
             return None
         return self._item(s, crop.obj_id, crop.T_cam_model, crop.K, crop.frame)
 
+    def _object_tensors(self, obj_id: int) -> dict:
+        """The item tensors that depend on the object alone, made once per object (and per
+        process): each item gets its own copies, cheaper than converting the arrays anew."""
+        tensors = self._per_object.get(obj_id)
+        if tensors is None:
+            obj = self.objects[obj_id]
+            tensors = self._per_object[obj_id] = {
+                "model_points": torch.tensor(obj.model_points),
+                "keypoints": torch.tensor(obj.keypoints),
+                "obj_id": torch.tensor(obj_id, dtype=torch.int64),
+                "obj_index": torch.tensor(self.objects.index_of(obj_id), dtype=torch.int64),
+                "symmetric": torch.tensor(obj.symmetric),
+                "diameter": torch.tensor(obj.diameter, dtype=torch.float32)}
+        return {k: v.clone() for k, v in tensors.items()}
+
     def _item(self, s: dict, obj_id: int, T_cam_model: np.ndarray, K: np.ndarray,
               frame: tuple) -> dict:
-        obj = self.objects[obj_id]
-        R, t = T_cam_model[:3, :3], T_cam_model[:3, 3]
+        T = np.array(T_cam_model, np.float32)       # copies: no item shares memory with another
         return {
             "rgb": torch.from_numpy(s["rgb"]),
             "points": torch.from_numpy(s["points"]),
             "choose": torch.from_numpy(s["choose"]),
-            "R": torch.tensor(R, dtype=torch.float32),
-            "t": torch.tensor(t, dtype=torch.float32),
-            "model_points": torch.tensor(obj.model_points),
-            "keypoints": torch.tensor(obj.keypoints),
-            "kp_targets": torch.from_numpy(keypoint_targets(s["points"], R, t, obj.keypoints)),
-            "obj_id": torch.tensor(obj_id, dtype=torch.int64),
-            "obj_index": torch.tensor(self.objects.index_of(obj_id), dtype=torch.int64),
-            "symmetric": torch.tensor(obj.symmetric),
-            "diameter": torch.tensor(obj.diameter, dtype=torch.float32),
-            "frame": torch.tensor(frame, dtype=torch.int64),
-            "K": torch.tensor(K, dtype=torch.float32),
+            "R": torch.from_numpy(np.ascontiguousarray(T[:3, :3])),
+            "t": torch.from_numpy(np.ascontiguousarray(T[:3, 3])),
+            **self._object_tensors(obj_id),
+            "frame": torch.from_numpy(np.array(frame, np.int64)),
+            "K": torch.from_numpy(np.array(K, np.float32)),
             "box": torch.from_numpy(s["box"]),
-            "n_valid": torch.tensor(s["n_valid"], dtype=torch.int64),
+            "n_valid": torch.from_numpy(np.array(s["n_valid"], np.int64)),
             **{k: torch.from_numpy(s[k]) for k in ("depth_roi", "depth_box", "verify_points",
                                                   "verify_colours") if k in s},
         }

@@ -79,13 +79,22 @@ def offset_loss(offsets: Tensor, targets: Tensor, smooth_l1_beta: float = 1.0) -
     return F.smooth_l1_loss(offsets, targets.to(offsets.dtype), beta=smooth_l1_beta)
 
 
+def keypoint_offsets(keypoints: Tensor, R: Tensor, t: Tensor, points: Tensor) -> Tensor:
+    """The offset targets: from each scene point to each posed model keypoint.
+
+    keypoints (..., K, 3) model frame, R (..., 3, 3), t (..., 3) camera from model, points
+    (..., N, 3) camera (leading dims broadcast) -> (..., N, K, 3), ``(R kp + t) - point``.
+    Training computes them per batch from the batch's poses, not per sample in the data set.
+    """
+    return transform_points(R, t, keypoints).unsqueeze(-3) - points.unsqueeze(-2)
+
+
 def _offset_targets(keypoints: Tensor, T: Tensor, R: Tensor, t: Tensor,
                     points: Tensor) -> Tensor:
-    """Point -> keypoint offsets of the model keypoints moved by a model -> model transform,
-    then posed: keypoints (..., K, 3), T (..., 4, 4), R (..., 3, 3), t (..., 3), points
-    (..., N, 3) (leading dims broadcast) -> (..., N, K, 3), ``R (T kp) + t - point``."""
-    posed = transform_points(R, t, transform_points(T[..., :3, :3], T[..., :3, 3], keypoints))
-    return posed.unsqueeze(-3) - points.unsqueeze(-2)
+    """:func:`keypoint_offsets` of the model keypoints moved by a model -> model transform
+    T (..., 4, 4) first: ``R (T kp) + t - point``, (..., N, K, 3)."""
+    return keypoint_offsets(transform_points(T[..., :3, :3], T[..., :3, 3], keypoints), R, t,
+                            points)
 
 
 def symmetric_offset_loss(offsets: Tensor, points: Tensor, keypoints: Tensor, R_gt: Tensor,

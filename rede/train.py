@@ -836,7 +836,7 @@ def _train_step(run: _Run, batch: dict, use_pose: bool, loss_cfg, doe_gen) -> di
     import torch
 
     from rede.api import predict_pose
-    from rede.loss import rede_loss
+    from rede.loss import keypoint_offsets, rede_loss
 
     cfg, dist, device = run.cfg, run.dist, run.dist.device
     sym_T, sym_mask, off_T, off_mask = run.symmetry
@@ -858,7 +858,8 @@ def _train_step(run: _Run, batch: dict, use_pose: bool, loss_cfg, doe_gen) -> di
     off_sym = None if off_T is None else {
         "points": b["points"], "keypoints": b["keypoints"],
         "transforms": off_T[b["obj_index"]], "mask": off_mask[b["obj_index"]]}
-    losses = rede_loss(out["offsets"], b["kp_targets"],
+    kp_targets = keypoint_offsets(b["keypoints"], b["R"], b["t"], b["points"])
+    losses = rede_loss(out["offsets"], kp_targets,
                        None if est is None else est.R,
                        None if est is None else est.t, b["R"], b["t"],
                        b["symmetric"], b["model_points"], loss_cfg, T, M,

@@ -14,6 +14,7 @@ from rede.data import (
     crop_and_sample,
     sample_cached_crop,
 )
+from rede.loss import keypoint_offsets
 from tests.fixtures import bop as fixtures_bop
 
 CFG = DataConfig(num_points=128, crop_size=32, min_valid_points=20, n_model_points=200,
@@ -103,9 +104,10 @@ def test_dataset_items_from_the_cache(cached, root):
     item = ds[3]
     assert item["points"].shape == (CFG.num_points, 3)
     # the targets point from each point to the posed keypoints
+    targets = keypoint_offsets(item["keypoints"], item["R"], item["t"], item["points"])
     kp = item["keypoints"].double() @ item["R"].double().T + item["t"].double()
-    np.testing.assert_allclose((item["points"].unsqueeze(1) + item["kp_targets"]).double(),
-                               kp.unsqueeze(0).expand_as(item["kp_targets"]), atol=1e-5)
+    np.testing.assert_allclose((item["points"].unsqueeze(1) + targets).double(),
+                               kp.unsqueeze(0).expand_as(targets), atol=1e-5)
 
 
 def test_persistent_workers_see_the_epoch(cached, root):

@@ -24,6 +24,7 @@ from rede.data import (
     square_box,
     worker_init_fn,
 )
+from rede.loss import keypoint_offsets
 from tests.fixtures import bop as fixtures_bop
 
 CFG = DataConfig(num_points=128, crop_size=32, min_valid_points=20, n_model_points=200)
@@ -59,7 +60,7 @@ def test_items_have_fixed_shapes_and_dtypes(root):
     expect = {"rgb": ((3, S, S), torch.float32), "points": ((N, 3), torch.float32),
               "choose": ((N,), torch.int64), "R": ((3, 3), torch.float32),
               "t": ((3,), torch.float32), "model_points": ((M, 3), torch.float32),
-              "keypoints": ((9, 3), torch.float32), "kp_targets": ((N, 9, 3), torch.float32),
+              "keypoints": ((9, 3), torch.float32),
               "obj_id": ((), torch.int64), "obj_index": ((), torch.int64),
               "symmetric": ((), torch.bool), "diameter": ((), torch.float32),
               "frame": ((3,), torch.int64), "K": ((3, 3), torch.float32),
@@ -81,9 +82,26 @@ def test_points_lie_on_the_posed_model_and_targets_add_up(root, dense_models):
         in_model = (p - t) @ R                       # R^T (p - t)
         d, _ = dense_models[int(item["obj_id"])].query(in_model.numpy())
         assert np.median(d) < 2e-3, (i, np.median(d))
+        targets = keypoint_offsets(item["keypoints"], item["R"], item["t"], item["points"])
         kp_cam = item["keypoints"] @ item["R"].T + item["t"]
-        torch.testing.assert_close(item["kp_targets"] + item["points"][:, None],
-                                   kp_cam[None].expand_as(item["kp_targets"]), atol=1e-6, rtol=0)
+        assert targets.shape == (CFG.num_points, 9, 3)
+        torch.testing.assert_close(targets + item["points"][:, None],
+                                   kp_cam[None].expand_as(targets), atol=1e-6, rtol=0)
+
+
+def test_items_share_no_memory(root):
+    """The per-object tensors are made once per object: an item changed in place must not
+    change the next item of the same object."""
+    ds = BOPPoseDataset(root, "test", CFG)
+    obj = int(ds[0]["obj_id"])
+    same = next(i for i in range(1, len(ds)) if int(ds[i]["obj_id"]) == obj)
+    first = ds[0]
+    before = {k: v.clone() for k, v in ds[same].items()}
+    for v in first.values():
+        v.zero_() if v.dtype != torch.bool else v.logical_not_()
+    after = ds[same]
+    for k, v in before.items():
+        assert torch.equal(after[k], v), k
 
 
 def test_choose_indexes_the_crop_pixel_of_each_point(root):

@@ -218,6 +218,26 @@ def test_symmetric_offset_loss_takes_the_closest_equivalent_pose():
                                                      0.01), offset_loss(offsets, targets, 0.01))
 
 
+def test_keypoint_offsets_point_from_each_point_to_each_posed_keypoint():
+    from rede.loss import keypoint_offsets
+
+    g = torch.Generator().manual_seed(1)
+    B, N, K = 4, 7, 9
+    kps = torch.randn(B, K, 3, generator=g, dtype=torch.float64) * 0.05
+    R = roma.random_rotmat(B, generator=g, dtype=torch.float64)
+    t = torch.randn(B, 3, generator=g, dtype=torch.float64) + torch.tensor([0.0, 0.0, 1.0],
+                                                                            dtype=torch.float64)
+    pts = torch.randn(B, N, 3, generator=g, dtype=torch.float64) * 0.03 + t[:, None]
+    out = keypoint_offsets(kps, R, t, pts)
+    assert out.shape == (B, N, K, 3)
+    for b in range(B):
+        for n in range(N):
+            for k in range(K):
+                torch.testing.assert_close(out[b, n, k], R[b] @ kps[b, k] + t[b] - pts[b, n])
+    # one sample without a batch dimension: the same values
+    torch.testing.assert_close(keypoint_offsets(kps[2], R[2], t[2], pts[2]), out[2])
+
+
 def _symmetric_offset_loss_through_every_set(offsets, points, keypoints, R_gt, t_gt, T, mask,
                                              beta):
     """The definition, differentiated through all S target sets at once."""
