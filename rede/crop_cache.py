@@ -175,7 +175,10 @@ class CropCache:
 
     def _open(self) -> dict:
         if self._arrays is None:      # opened lazily: in each data-loader worker, not pickled
-            self._arrays = {k: np.load(self.folder / f"{k}.npy", mmap_mode="r") for k in ARRAYS}
+            # plain ndarray views of the (read-only) memory maps, which they keep open:
+            # indexing a np.memmap runs Python code per access, a third of a crop's read
+            self._arrays = {k: np.load(self.folder / f"{k}.npy", mmap_mode="r").view(np.ndarray)
+                            for k in ARRAYS}
         return self._arrays
 
     def __getstate__(self):
@@ -207,7 +210,7 @@ class CropCache:
         a = self._open()
         fr = a["frame"][i]
         return CachedCrop(np.asarray(a["rgb"][i]),
-                          a["depth"][i].astype(np.float32) * np.float32(DEPTH_UNIT),
+                          np.multiply(a["depth"][i], np.float32(DEPTH_UNIT), dtype=np.float32),
                           np.asarray(a["mask"][i]), np.array(a["box"][i], np.int64),
                           np.array(a["K"][i], np.float64), np.array(a["T"][i], np.float64),
                           int(a["obj_id"][i]), (int(fr[0]), int(fr[1]), int(fr[2])))

@@ -398,7 +398,7 @@ class PoseDataset(Dataset):
 
     @property
     def epoch(self) -> int:
-        return int(self._epoch[0])
+        return int(self._epoch.item())
 
     def set_epoch(self, epoch: int) -> None:
         self._epoch[0] = int(epoch)
