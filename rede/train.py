@@ -941,7 +941,8 @@ def _run_epoch(run: _Run, epoch: int, progress: bool) -> dict:
         for k, v in vals.items():
             sums[k] += v
             window[k] += v
-        bar.set_postfix(loss=f"{sums['loss'] / done:.4f}")
+        # refresh=False: shown at the bar's own pace (tqdm's mininterval), not redrawn each step
+        bar.set_postfix(loss=f"{sums['loss'] / done:.4f}", refresh=False)
         if in_window == cfg.log_every:
             means = _mean_over_processes(dist, window, in_window)
             if run.log is not None:

@@ -371,7 +371,7 @@ def train_refiner(cfg: RefinerTrainConfig, ckpt: str | Path, data_root: str | Pa
                     window[k] += v
                 bar.update(1)
                 bar.set_postfix(add_s=f"{sums['init_add_s'] / done:.4f}->"
-                                      f"{sums['loss_last'] / done:.4f}")
+                                      f"{sums['loss_last'] / done:.4f}", refresh=False)
                 if in_window == cfg.log_every:
                     log.write({"epoch": epoch, "step": step, "kind": "step", "lr": lr,
                                **{k: v / in_window for k, v in window.items()}})
