@@ -209,9 +209,9 @@ class CropCache:
             i = int(self.rows[i])
         a = self._open()
         fr = a["frame"][i]
-        return CachedCrop(np.asarray(a["rgb"][i]),
+        return CachedCrop(a["rgb"][i],
                           np.multiply(a["depth"][i], np.float32(DEPTH_UNIT), dtype=np.float32),
-                          np.asarray(a["mask"][i]), np.array(a["box"][i], np.int64),
+                          a["mask"][i], np.array(a["box"][i], np.int64),
                           np.array(a["K"][i], np.float64), np.array(a["T"][i], np.float64),
                           int(a["obj_id"][i]), (int(fr[0]), int(fr[1]), int(fr[2])))
 

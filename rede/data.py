@@ -398,7 +398,7 @@ class PoseDataset(Dataset):
 
     @property
     def epoch(self) -> int:
-        return int(self._epoch.item())
+        return self._epoch.item()
 
     def set_epoch(self, epoch: int) -> None:
         self._epoch[0] = int(epoch)
@@ -478,7 +478,7 @@ class PoseDataset(Dataset):
 
     def _item(self, s: dict, obj_id: int, T_cam_model: np.ndarray, K: np.ndarray,
               frame: tuple) -> dict:
-        T = np.array(T_cam_model, np.float32)       # copies: no item shares memory with another
+        T = np.asarray(T_cam_model, np.float32)     # R and t below are copies of its slices
         return {
             "rgb": torch.from_numpy(s["rgb"]),
             "points": torch.from_numpy(s["points"]),

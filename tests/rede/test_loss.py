@@ -6,6 +6,7 @@ import torch
 
 from rede.loss import (
     LossConfig,
+    keypoint_offsets,
     offset_loss,
     pose_terms,
     rede_loss,
@@ -219,8 +220,6 @@ def test_symmetric_offset_loss_takes_the_closest_equivalent_pose():
 
 
 def test_keypoint_offsets_point_from_each_point_to_each_posed_keypoint():
-    from rede.loss import keypoint_offsets
-
     g = torch.Generator().manual_seed(1)
     B, N, K = 4, 7, 9
     kps = torch.randn(B, K, 3, generator=g, dtype=torch.float64) * 0.05
