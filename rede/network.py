@@ -401,7 +401,8 @@ class REDENet(nn.Module):
         return sample_pixels(self.cnn(rgb.contiguous(memory_format=torch.channels_last)),
                              choose, rgb.shape[-2:])
 
-    def forward(self, rgb: Tensor, points: Tensor, choose: Tensor, obj_index: Tensor) -> dict:
+    def forward(self, rgb: Tensor, points: Tensor, choose: Tensor, obj_index: Tensor,
+                with_conf: bool = True) -> dict:
         """Predict keypoint offsets and confidences for each point.
 
         rgb (B, 3, H, W) float, points (B, N, 3) metres, choose (B, N) int64 row-major pixel
@@ -410,6 +411,9 @@ class REDENet(nn.Module):
 
         - ``offsets`` (B, N, K, 3): keypoint minus point, metres, camera frame;
         - ``conf`` (B, N, K): confidences normalised over the points (sum 1 per keypoint);
+          None with ``with_conf=False``, which skips the confidence head: a training step
+          that reads no confidence (the offset loss alone) then neither computes it nor
+          gives that head a gradient, as it would not have had one anyway;
         - ``embedding`` (B, N, E): the per-point colour embedding (not detached; detach it
           for a refiner trained on a frozen estimator);
         - ``center`` (B, 3): the mean of ``points`` that was subtracted before the PointNet.
@@ -432,8 +436,10 @@ class REDENet(nn.Module):
         offsets = self.offset_head(local, glob, obj).view(B, N, K, 3)
         if scale != 1.0:
             offsets = offsets * scale
-        conf = torch.sigmoid(self.conf_head(local, glob, obj))
-        conf = conf / (CONF_EPS + conf.sum(dim=1, keepdim=True))
+        conf = None
+        if with_conf:
+            conf = torch.sigmoid(self.conf_head(local, glob, obj))
+            conf = conf / (CONF_EPS + conf.sum(dim=1, keepdim=True))
         return {"offsets": offsets, "conf": conf, "embedding": emb, "center": center}
 
 

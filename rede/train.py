@@ -52,6 +52,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import importlib
 import logging
 import math
@@ -841,15 +842,21 @@ def _train_step(run: _Run, batch: dict, use_pose: bool, loss_cfg, doe_gen) -> di
     cfg, dist, device = run.cfg, run.dist, run.dist.device
     sym_T, sym_mask, off_T, off_mask = run.symmetry
 
+    # the confidences are read by the DOE (the pose loss) and the confidence loss only: a
+    # step with neither skips the confidence head (its parameters get no gradient either way)
+    with_conf = use_pose or loss_cfg.confidence_weight > 0
+
     def forward(*args):
         """The network under autocast; outputs back in float32 for the DOE and the loss."""
         with torch.autocast(device.type, dtype=run.amp_dtype):
-            out = run.net(*args)
-        return {k: v.float() if v.is_floating_point() else v for k, v in out.items()}
+            out = run.net(*args, with_conf=with_conf)
+        return {k: v.float() if v is not None and v.is_floating_point() else v
+                for k, v in out.items()}
 
     b = {k: v.to(device) for k, v in batch.items()}
     field = run.estimator.residual_field(b["obj_index"]) if use_pose else None
-    out, est = predict_pose(forward if run.amp_dtype is not None else run.net,
+    out, est = predict_pose(forward if run.amp_dtype is not None
+                            else functools.partial(run.net, with_conf=with_conf),
                             b["rgb"], b["points"], b["choose"],
                             b["obj_index"], b["keypoints"] if use_pose else None,
                             b["model_points"], run.settings, doe_gen, field)

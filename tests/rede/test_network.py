@@ -155,6 +155,29 @@ def test_an_unused_head_gets_no_gradient():
     assert all(p.grad is not None for p in net.offset_head.parameters())
 
 
+def test_without_conf_the_same_offsets_and_gradients():
+    """``with_conf=False`` skips the confidence head only: the same offsets, embedding and
+    centre, and the same gradients for every other parameter, as the full forward."""
+    torch.manual_seed(0)
+    net = REDENet(NetworkConfig(preset="light", n_objects=2, num_keypoints=K)).train()
+    inputs = _inputs(3, 50, 64, 2, seed=5)
+    runs = []
+    for with_conf in (True, False):
+        net.zero_grad(set_to_none=True)
+        out = net(*inputs, with_conf=with_conf)
+        out["offsets"].square().sum().backward()
+        runs.append((out, {n: p.grad.clone() for n, p in net.named_parameters()
+                           if p.grad is not None}))
+    (full, g_full), (lean, g_lean) = runs
+    assert lean["conf"] is None and full["conf"].shape == (3, 50, K)
+    for key in ("offsets", "embedding", "center"):
+        torch.testing.assert_close(lean[key], full[key], rtol=0, atol=0)
+    assert g_lean.keys() == g_full.keys()
+    assert not any(n.startswith("conf_head") for n in g_lean)
+    for n in g_full:
+        torch.testing.assert_close(g_lean[n], g_full[n], rtol=0, atol=0)
+
+
 def test_weights_keep_the_default_layout():
     """Optimiser states from checkpoints made before must match the weights' strides."""
     net = REDENet(NetworkConfig(preset="light", n_objects=2, num_keypoints=K))

@@ -161,6 +161,27 @@ def test_amp_on_the_cpu_runs_the_network_under_bf16_autocast(root, tmp_path, mon
     assert all(v.dtype == torch.float32 for v in state["model"].values() if v.is_floating_point())
 
 
+@pytest.mark.parametrize("confidence_weight", [0.0, 1.0])
+def test_steps_that_read_no_confidence_skip_the_confidence_head(root, tmp_path, monkeypatch,
+                                                                confidence_weight):
+    """The confidence head runs in the steps whose loss reads it (the pose loss, or the
+    confidence loss), and in none of the offset-only steps before the pose loss starts."""
+    from rede.network import REDENet
+    seen, real = [], REDENet.forward
+
+    def spy(self, *args, **kwargs):
+        out = real(self, *args, **kwargs)
+        if self.training:
+            seen.append(out["conf"] is not None)
+        return out
+    monkeypatch.setattr(REDENet, "forward", spy)
+    cfg = fixtures_rede.tiny_config(epochs=2, pose_loss_start_epoch=1, max_steps_per_epoch=2)
+    cfg = dataclasses.replace(cfg, loss=dataclasses.replace(
+        cfg.loss, confidence_weight=confidence_weight))
+    train(cfg, root, fixtures_rede.SPLIT, tmp_path / "run", progress=False)
+    assert seen == ([True] * 4 if confidence_weight else [False, False, True, True])
+
+
 def test_resume_after_interruption_matches_straight_run(root, tmp_path):
     cfg = fixtures_rede.tiny_config(epochs=3, pose_loss_start_epoch=2, max_steps_per_epoch=3)
     train(cfg, root, fixtures_rede.SPLIT, tmp_path / "straight", progress=False)
