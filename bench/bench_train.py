@@ -4,6 +4,10 @@ code of an earlier revision.
     python bench/bench_train.py --data data/ycb_sim --baseline-rev bdd0e00 [--steps 200]
         [--rounds 3] [--pose-loss] [--arms NAME ...] [--json FILE]
 
+    # a change against the revision before it, both in one arm's configuration:
+    python bench/bench_train.py --data data/ycb_sim --baseline-rev HEAD~1 \
+        --baseline-args "--num-workers 0 --threads 2 --amp" --arms "crop cache + bf16"
+
 Each arm is one ``rede train`` run of ``--steps`` steps (one epoch, no validation, the
 recipe ``configs/ycb_sim/train.yaml``) in its own process, and its rate is the steps times
 the run's batch (its ``config.yaml``) over the epoch's ``seconds`` in ``log.csv``: the
@@ -34,6 +38,7 @@ import argparse
 import csv
 import json
 import os
+import shlex
 import statistics
 import subprocess
 import sys
@@ -100,6 +105,11 @@ def main(argv=None) -> int:
     p.add_argument("--rounds", type=int, default=3, help="interleaved repetitions of the arms")
     p.add_argument("--baseline-rev", help="git revision whose training loop is the baseline "
                                           "(bdd0e00: the code when the throughput target was set)")
+    p.add_argument("--baseline-args", default="--threads 1", metavar="ARGS",
+                   help="the baseline's extra rede train arguments, one string (default "
+                        "'--threads 1', bdd0e00's recipe); an A/B of a change against the "
+                        "revision before it passes the arm's own, e.g. '--num-workers 0 "
+                        "--threads 2 --amp' with --arms 'crop cache + bf16'")
     p.add_argument("--pose-loss", action="store_true", help="time the pose loss too")
     p.add_argument("--json", type=Path, help="write the rates of every round here")
     p.add_argument("--arms", nargs="+", metavar="NAME",
@@ -126,7 +136,8 @@ def main(argv=None) -> int:
             subprocess.run(["git", "-C", str(REPO), "worktree", "prune"], check=True)
             subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "-q",
                             str(tree), a.baseline_rev], check=True)
-            arms.insert(0, (f"baseline ({a.baseline_rev})", tree, 1, ["--threads", "1"]))
+            arms.insert(0, (f"baseline ({a.baseline_rev})", tree, 1,
+                            shlex.split(a.baseline_args)))
         try:
             rates: dict[str, list[float]] = {name: [] for name, _, _, _ in arms}
             for r in range(a.rounds):
