@@ -241,7 +241,7 @@ def confidence_loss(points: Tensor, offsets: Tensor, conf: Tensor, kp_targets: T
     return err[keep].mean() if bool(keep.any()) else conf.sum() * 0.0
 
 
-def rede_loss(offsets: Tensor, kp_targets: Tensor, R: Tensor | None, t: Tensor | None,
+def rede_loss(offsets: Tensor, kp_targets: Tensor | None, R: Tensor | None, t: Tensor | None,
               R_gt: Tensor, t_gt: Tensor, symmetric: Tensor, model_points: Tensor,
               cfg: LossConfig | None = None, sym_transforms: Tensor | None = None,
               sym_mask: Tensor | None = None, offset_symmetries: dict | None = None,
@@ -258,21 +258,33 @@ def rede_loss(offsets: Tensor, kp_targets: Tensor, R: Tensor | None, t: Tensor |
     ``conf`` (B, N, K): for :func:`confidence_loss` (needed when ``cfg.confidence_weight >
     0``) -> dict of scalars ``total, offset, pose, trans, rot, confidence`` (pose, trans,
     rot: batch means, zero when no pose is given; confidence zero when off).
+
+    ``kp_targets`` may be None where ``offset_symmetries`` is given: they are then computed
+    (:func:`keypoint_offsets` of its points and keypoints at the true pose) only if a term
+    reads them, which the symmetric offset loss without the confidence loss does not.
     """
     cfg = cfg or LossConfig()
+    if kp_targets is None:
+        if offset_symmetries is None:
+            raise ValueError("rede_loss: kp_targets None needs offset_symmetries (the points "
+                             "and keypoints to compute them from)")
+        o = offset_symmetries
+        targets = lambda: keypoint_offsets(o["keypoints"], R_gt, t_gt, o["points"])  # noqa: E731
+    else:
+        targets = lambda: kp_targets                                                  # noqa: E731
     if (cfg.symmetric_offsets and offset_symmetries is not None
             and bool(offset_symmetries["mask"][:, 1:].any())):   # else: kp_targets as they are
         o = offset_symmetries
         off = symmetric_offset_loss(offsets, o["points"], o["keypoints"], R_gt, t_gt,
                                     o["transforms"], o["mask"], cfg.smooth_l1_beta)
     else:
-        off = offset_loss(offsets, kp_targets, cfg.smooth_l1_beta)
+        off = offset_loss(offsets, targets(), cfg.smooth_l1_beta)
     zero = off.new_zeros(())
     conf_term = zero
     if cfg.confidence_weight > 0:
         if points is None or conf is None:
             raise ValueError("rede_loss: confidence_weight > 0 needs the points and the confidences")
-        conf_term = confidence_loss(points, offsets, conf, kp_targets, symmetric)
+        conf_term = confidence_loss(points, offsets, conf, targets(), symmetric)
     base = off + cfg.confidence_weight * conf_term
     if R is None or t is None:
         if cfg.use_pose_loss:

@@ -865,7 +865,9 @@ def _train_step(run: _Run, batch: dict, use_pose: bool, loss_cfg, doe_gen) -> di
     off_sym = None if off_T is None else {
         "points": b["points"], "keypoints": b["keypoints"],
         "transforms": off_T[b["obj_index"]], "mask": off_mask[b["obj_index"]]}
-    kp_targets = keypoint_offsets(b["keypoints"], b["R"], b["t"], b["points"])
+    # with the symmetry tables the loss computes the plain targets only if a term reads them
+    kp_targets = None if off_sym is not None else \
+        keypoint_offsets(b["keypoints"], b["R"], b["t"], b["points"])
     losses = rede_loss(out["offsets"], kp_targets,
                        None if est is None else est.R,
                        None if est is None else est.t, b["R"], b["t"],

@@ -320,3 +320,37 @@ def test_confidence_loss_skips_symmetric_samples_and_joins_the_total():
     with pytest.raises(ValueError, match="confidence"):
         rede_loss(offsets, kp_targets, None, None, torch.eye(3)[None], torch.zeros(1, 3),
                   torch.zeros(1, dtype=torch.bool), torch.zeros(1, 5, 3), cfg)
+
+
+@pytest.mark.parametrize("confidence_weight", [0.0, 1.0])
+@pytest.mark.parametrize("symmetric_row", [False, True])
+def test_rede_loss_computes_the_targets_it_reads(confidence_weight, symmetric_row):
+    """``kp_targets=None`` with ``offset_symmetries``: the same losses as the targets passed
+    in, whichever term reads them (the plain offset loss when no row has a symmetry, the
+    confidence loss); without the symmetries it is an error."""
+    import roma
+
+    from rede.loss import LossConfig, keypoint_offsets, rede_loss
+    g = torch.Generator().manual_seed(3)
+    B, N, K = 3, 20, 4
+    points = torch.randn(B, N, 3, generator=g) * 0.03 + torch.tensor([0.0, 0.0, 0.7])
+    kps = torch.randn(B, K, 3, generator=g) * 0.05
+    R_gt = roma.rotvec_to_rotmat(torch.randn(B, 3, generator=g))
+    t_gt = torch.tensor([0.0, 0.0, 0.7]).expand(B, 3)
+    targets = keypoint_offsets(kps, R_gt, t_gt, points)
+    offsets = targets + 0.01 * torch.randn(targets.shape, generator=g)
+    conf = torch.rand(B, N, K, generator=g)
+    T = torch.eye(4).expand(B, 2, 4, 4).clone()
+    T[:, 1, :3, :3] = roma.rotvec_to_rotmat(torch.tensor([0.0, 0.0, 3.14159]))
+    mask = torch.tensor([[True, symmetric_row]] * B)
+    sym = {"points": points, "keypoints": kps, "transforms": T, "mask": mask}
+    cfg = LossConfig(use_pose_loss=False, confidence_weight=confidence_weight,
+                     smooth_l1_beta=0.01)
+    args = (None, None, R_gt, t_gt, torch.zeros(B, dtype=torch.bool), torch.zeros(B, 5, 3), cfg)
+    kw = dict(offset_symmetries=sym, points=points, conf=conf)
+    want = rede_loss(offsets, targets, *args, **kw)
+    got = rede_loss(offsets, None, *args, **kw)
+    for key in ("total", "offset", "confidence"):
+        torch.testing.assert_close(got[key], want[key])
+    with pytest.raises(ValueError, match="offset_symmetries"):
+        rede_loss(offsets, None, *args, points=points, conf=conf)
