@@ -44,9 +44,23 @@ def project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 def backproject_pixels(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Pixels (N,) ``u`` (column), ``v`` (row) at depths ``z`` (N,) metres -> (N, 3) camera
-    points (the inverse of :func:`project`, skew included)."""
+    points (the inverse of :func:`project`, skew included).
+
+    A pinhole K (upper triangular, last row ``0 0 1``) is inverted by back-substitution,
+    ``y = (v - cy) / fy``, ``x = (u - cx - s y) / fx``: the same points as
+    ``K^-1 (u, v, 1) z`` to float64 rounding, without ``np.linalg.inv``'s overhead, which
+    cost half of the call on a training sample's 256 pixels.  Any other K is inverted."""
+    K = np.asarray(K, np.float64)
+    z = np.asarray(z, np.float64)
+    if K[1, 0] == 0 and K[2, 0] == 0 and K[2, 1] == 0 and K[2, 2] == 1:
+        out = np.empty((len(z), 3), np.float64)
+        y = (np.asarray(v, np.float64) - K[1, 2]) / K[1, 1]
+        out[:, 0] = (np.asarray(u, np.float64) - K[0, 2] - K[0, 1] * y) / K[0, 0] * z
+        out[:, 1] = y * z
+        out[:, 2] = z
+        return out
     uv1 = np.stack([u, v, np.ones_like(u)], 1).astype(np.float64)
-    return (uv1 @ np.linalg.inv(np.asarray(K, np.float64)).T) * np.asarray(z, np.float64)[:, None]
+    return (uv1 @ np.linalg.inv(K).T) * z[:, None]
 
 
 def backproject_depth(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:

@@ -34,6 +34,24 @@ def test_skewed_intrinsics_round_trip():
     assert np.allclose(backproject_pixels(uv[:, 0], uv[:, 1], p[:, 2], Ks), p)
 
 
+def test_backproject_pixels_is_the_inverse_intrinsics_for_any_camera_matrix():
+    """Pinhole matrices (with and without skew) take back-substitution, any other matrix
+    the inverse: both give ``K^-1 (u, v, 1) z``."""
+    rng = np.random.default_rng(4)
+    u, v = rng.uniform(0, 64, 50), rng.uniform(0, 48, 50)
+    z = rng.uniform(0.3, 2.0, 50).astype(np.float32)
+    skewed = K.copy()
+    skewed[0, 1] = 3.0
+    general = K.copy()
+    general[2] = [1e-4, -2e-4, 1.0]             # not a pinhole matrix
+    for cam in (K, skewed, general):
+        want = (np.stack([u, v, np.ones_like(u)], 1) @ np.linalg.inv(cam).T) \
+            * z.astype(np.float64)[:, None]
+        got = backproject_pixels(u, v, z, cam)
+        assert got.dtype == np.float64 and got.shape == (50, 3)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+
+
 def test_invert_and_transform_rigid():
     T = np.eye(4)
     T[:3, :3] = Rotation.from_rotvec([0.3, -1.1, 0.4]).as_matrix()
