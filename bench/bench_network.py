@@ -3,7 +3,8 @@
 For each preset and batch size B it feeds random crops (S x S), N points and K = 9 keypoints,
 and reports, per object: inference milliseconds of the forward pass, of forward + DOE
 (``rede.doe.estimate_pose``, M model points), and of one training step (forward + backward of
-the offset loss), plus forward GFLOP per object (``torch.utils.flop_counter``) and parameter
+the offset loss, without the confidence head, as training's offset-only steps run it),
+plus forward GFLOP per object (``torch.utils.flop_counter``) and parameter
 counts.  Times are the median and the minimum over repeats after a warm-up (the minimum is
 the less noisy figure on a shared CPU).
 
@@ -114,9 +115,10 @@ def main(argv=None) -> None:
                     target = torch.zeros(B, args.n_points, K, 3, device=device)
 
                     def step(amp=False):
+                        # as training's offset-only steps: the confidence head skipped
                         net.zero_grad(set_to_none=True)
                         with torch.autocast(device.type, torch.bfloat16, enabled=amp):
-                            out = net(rgb, pts, choose, obj)
+                            out = net(rgb, pts, choose, obj, with_conf=False)
                         torch.nn.functional.smooth_l1_loss(out["offsets"].float(),
                                                            target).backward()
                     tr = _timed(step, device, max(3, args.repeats // 2))
