@@ -89,12 +89,16 @@ def keypoint_offsets(keypoints: Tensor, R: Tensor, t: Tensor, points: Tensor) ->
     return transform_points(R, t, keypoints).unsqueeze(-3) - points.unsqueeze(-2)
 
 
+def _moved_keypoints(keypoints: Tensor, T: Tensor) -> Tensor:
+    """Model keypoints (..., K, 3) moved by a model -> model transform T (..., 4, 4)."""
+    return transform_points(T[..., :3, :3], T[..., :3, 3], keypoints)
+
+
 def _offset_targets(keypoints: Tensor, T: Tensor, R: Tensor, t: Tensor,
                     points: Tensor) -> Tensor:
     """:func:`keypoint_offsets` of the model keypoints moved by a model -> model transform
     T (..., 4, 4) first: ``R (T kp) + t - point``, (..., N, K, 3)."""
-    return keypoint_offsets(transform_points(T[..., :3, :3], T[..., :3, 3], keypoints), R, t,
-                            points)
+    return keypoint_offsets(_moved_keypoints(keypoints, T), R, t, points)
 
 
 def symmetric_offset_loss(offsets: Tensor, points: Tensor, keypoints: Tensor, R_gt: Tensor,
@@ -133,10 +137,8 @@ def symmetric_offset_loss(offsets: Tensor, points: Tensor, keypoints: Tensor, R_
     if rows.numel():
         with torch.no_grad():
             used = int(sym_mask[rows].sum(1).max())   # real rows come first: drop the padding
-            Ts = T[rows, :used]
             posed = transform_points(R[rows, None], t[rows, None],                # (b, S, K, 3)
-                                     transform_points(Ts[..., :3, :3], Ts[..., :3, 3],
-                                                      kp[rows, None]))
+                                     _moved_keypoints(kp[rows, None], T[rows, :used]))
             votes = offsets.detach()[rows] + pts[rows].unsqueeze(-2)             # (b, N, K, 3)
             per = torch.stack([
                 F.smooth_l1_loss(v.unsqueeze(0).expand(used, -1, -1, -1),
@@ -264,27 +266,26 @@ def rede_loss(offsets: Tensor, kp_targets: Tensor | None, R: Tensor | None, t: T
     reads them, which the symmetric offset loss without the confidence loss does not.
     """
     cfg = cfg or LossConfig()
+    o = offset_symmetries
+    symmetric_path = (cfg.symmetric_offsets and o is not None
+                      and bool(o["mask"][:, 1:].any()))       # else: the plain targets
     if kp_targets is None:
-        if offset_symmetries is None:
+        if o is None:
             raise ValueError("rede_loss: kp_targets None needs offset_symmetries (the points "
                              "and keypoints to compute them from)")
-        o = offset_symmetries
-        targets = lambda: keypoint_offsets(o["keypoints"], R_gt, t_gt, o["points"])  # noqa: E731
-    else:
-        targets = lambda: kp_targets                                                  # noqa: E731
-    if (cfg.symmetric_offsets and offset_symmetries is not None
-            and bool(offset_symmetries["mask"][:, 1:].any())):   # else: kp_targets as they are
-        o = offset_symmetries
+        if not symmetric_path or cfg.confidence_weight > 0:  # a term reads them: once
+            kp_targets = keypoint_offsets(o["keypoints"], R_gt, t_gt, o["points"])
+    if symmetric_path:
         off = symmetric_offset_loss(offsets, o["points"], o["keypoints"], R_gt, t_gt,
                                     o["transforms"], o["mask"], cfg.smooth_l1_beta)
     else:
-        off = offset_loss(offsets, targets(), cfg.smooth_l1_beta)
+        off = offset_loss(offsets, kp_targets, cfg.smooth_l1_beta)
     zero = off.new_zeros(())
     conf_term = zero
     if cfg.confidence_weight > 0:
         if points is None or conf is None:
             raise ValueError("rede_loss: confidence_weight > 0 needs the points and the confidences")
-        conf_term = confidence_loss(points, offsets, conf, targets(), symmetric)
+        conf_term = confidence_loss(points, offsets, conf, kp_targets, symmetric)
     base = off + cfg.confidence_weight * conf_term
     if R is None or t is None:
         if cfg.use_pose_loss:

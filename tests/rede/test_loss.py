@@ -328,9 +328,6 @@ def test_rede_loss_computes_the_targets_it_reads(confidence_weight, symmetric_ro
     """``kp_targets=None`` with ``offset_symmetries``: the same losses as the targets passed
     in, whichever term reads them (the plain offset loss when no row has a symmetry, the
     confidence loss); without the symmetries it is an error."""
-    import roma
-
-    from rede.loss import LossConfig, keypoint_offsets, rede_loss
     g = torch.Generator().manual_seed(3)
     B, N, K = 3, 20, 4
     points = torch.randn(B, N, 3, generator=g) * 0.03 + torch.tensor([0.0, 0.0, 0.7])
