@@ -334,7 +334,11 @@ class DenseFusionFeat(nn.Module):
         g2, c2 = F.relu(self.geo2(g1)), F.relu(self.col2(c1))
         level2 = torch.cat([g2, c2], dim=-1)
         g = F.relu(self.fuse2(F.relu(self.fuse1(level2))))
-        return torch.cat([g1, c1, level2], dim=-1), g.mean(dim=1)
+        # sum / N and not mean: mean's backward divides the expanded (B, N, G) gradient
+        # and, in bf16, its forward first copies g to float32; here the division
+        # touches only (B, G).  The same bits in float32, and in bf16 for a power-of-two
+        # N (the recipe's 256); otherwise bf16 rounds the sum first (one bf16 step)
+        return torch.cat([g1, c1, level2], dim=-1), g.sum(dim=1) / g.shape[1]
 
 
 class PerObjectLinear(nn.Module):

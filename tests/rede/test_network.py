@@ -4,6 +4,7 @@ import torch
 from rede.core.config import from_dict, to_dict
 from rede.network import (
     PRESETS,
+    DenseFusionFeat,
     NetworkConfig,
     REDENet,
     count_parameters,
@@ -143,6 +144,39 @@ def test_upsample_bilinear_is_f_interpolate_with_its_gradient(shape, size):
     with torch.autocast("cpu", dtype=torch.bfloat16):    # keeps the input's dtype
         assert upsample_bilinear(x.detach().bfloat16(), size).dtype == torch.bfloat16
         assert upsample_bilinear(x.detach().float(), size).dtype == torch.float32
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("N", [64, 50])
+def test_global_feature_is_the_mean_over_points_with_its_gradient(dtype, N):
+    """The pooled feature is the points' mean of the last per-point layer, and its backward
+    mean's, written as sum / N (which skips the expanded division of mean's backward).
+    To the bit in float32, and in bf16 where N is a power of two, as in the recipe (256
+    points); otherwise bf16 rounds the sum before the division, within one bf16 step."""
+    torch.manual_seed(0)
+    feat = DenseFusionFeat(emb_dim=8, point_dims=(16, 32), fusion_dim=24, global_dim=20)
+    xyz, emb = torch.randn(3, N, 3), torch.randn(3, N, 8)
+    w = torch.randn(3, 20)
+
+    def reference(m, xyz, emb):          # the definition, with torch's mean
+        g1, c1 = torch.relu(m.geo1(xyz)), torch.relu(m.col1(emb))
+        level2 = torch.cat([torch.relu(m.geo2(g1)), torch.relu(m.col2(c1))], dim=-1)
+        return torch.relu(m.fuse2(torch.relu(m.fuse1(level2)))).mean(dim=1)
+
+    grads = []
+    for fn in (lambda m, a, b: m(a, b)[1], reference):
+        feat.zero_grad(set_to_none=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
+            glob = fn(feat, xyz, emb)
+        assert glob.shape == (3, 20) and glob.dtype == dtype
+        (glob.float() * w).sum().backward()
+        grads.append((glob.detach(), {n: p.grad.clone() for n, p in feat.named_parameters()}))
+    (out, g_out), (ref, g_ref) = grads
+    exact = dtype == torch.float32 or N & (N - 1) == 0
+    tol = dict(rtol=0, atol=0) if exact else dict(rtol=2.0 ** -7, atol=1e-3)
+    torch.testing.assert_close(out, ref, **tol)
+    for n in g_ref:
+        torch.testing.assert_close(g_out[n], g_ref[n], **tol)
 
 
 def test_an_unused_head_gets_no_gradient():
