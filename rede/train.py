@@ -77,7 +77,8 @@ LR_SCHEDULES = ("cosine", "step", "constant")
 #: Fields that may differ between a run and its ``--resume``.
 RESUMABLE_CHANGES = ("epochs", "num_workers", "device", "log_every", "tensorboard",
                      "dist_backend", "amp", "amp_dtype", "sync_batchnorm", "crop_cache",
-                     "crop_cache_dir", "init_from")  # init_from: only read when a run starts
+                     "crop_cache_dir", "init_from",   # init_from: only read when a run starts
+                     "keep_freed_memory")
 LOG_FIELDS = ("epoch", "step", "kind", "lr", "loss", "offset", "pose", "trans", "rot",
               "skipped", "val_adds_auc", "val_add_s_auc", "val_adds_below_2cm",
               "val_add_s_below_01d", "val_rot_median_deg", "val_rot_p90_deg", "val_kp_err_mm",
@@ -176,6 +177,10 @@ class TrainOptions:
     crop_cache: bool = field(default=True, metadata={
         "help": "decode each training sample's crop once and augment the cached crop "
                 "(rede.crop_cache; ground-truth masks only)"})
+    keep_freed_memory: bool = field(default=True, metadata={
+        "help": "glibc malloc keeps freed memory mapped for reuse instead of returning it "
+                "each step (rede.core.memory; spares the page faults of re-allocating the "
+                "same tensors every step; nothing computed changes)"})
     crop_cache_dir: Optional[str] = field(default=None, metadata={
         "help": "where the crop cache lives (default: $REDE_CACHE_DIR/crops)"})
     datasets: Optional[list[str]] = field(default=None, metadata={
@@ -606,8 +611,11 @@ def train(cfg: TrainConfig, data_root: str | Path, split: str, out_dir: str | Pa
     initialised here (:func:`rede.distributed.process_group`) and the model is trained with
     ``DistributedDataParallel`` (see the module docstring).
     """
+    from rede.core.memory import keep_freed_memory
     from rede.distributed import process_group
 
+    if cfg.keep_freed_memory:       # process-wide, like the thread count; workers inherit it
+        keep_freed_memory()
     with process_group(cfg.dist_backend, cfg.device) as dist:
         roots = [Path(r) for r in data_root] if isinstance(data_root, (list, tuple)) \
             else Path(data_root)

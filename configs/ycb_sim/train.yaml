@@ -14,6 +14,7 @@ lr_min: 0.00001
 grad_clip: 10.0
 num_workers: 0           # the crop cache makes a sample ~1.5 ms: no worker processes needed
 crop_cache: true
+keep_freed_memory: true   # malloc keeps freed memory for reuse: no page faults each step
 seed: 0
 val_split: null          # or a split of the same data set; null: hold out val_fraction of the scenes
 val_fraction: 0.1

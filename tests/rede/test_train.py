@@ -182,6 +182,20 @@ def test_steps_that_read_no_confidence_skip_the_confidence_head(root, tmp_path, 
     assert seen == ([True] * 4 if confidence_weight else [False, False, True, True])
 
 
+@pytest.mark.parametrize("keep", [True, False])
+def test_training_keeps_freed_memory_when_configured(root, tmp_path, monkeypatch, keep):
+    """``keep_freed_memory`` (the default) sets the allocator before training; off, the
+    process's allocator is left alone."""
+    import rede.core.memory as memory
+    calls = []
+    monkeypatch.setattr(memory, "keep_freed_memory", lambda: calls.append(1) or True)
+    cfg = dataclasses.replace(fixtures_rede.tiny_config(epochs=1, max_steps_per_epoch=1),
+                              keep_freed_memory=keep)
+    train(cfg, root, fixtures_rede.SPLIT, tmp_path / "run", progress=False)
+    assert calls == ([1] if keep else [])
+    assert TrainConfig().keep_freed_memory
+
+
 def test_resume_after_interruption_matches_straight_run(root, tmp_path):
     cfg = fixtures_rede.tiny_config(epochs=3, pose_loss_start_epoch=2, max_steps_per_epoch=3)
     train(cfg, root, fixtures_rede.SPLIT, tmp_path / "straight", progress=False)
