@@ -10,7 +10,8 @@ first use).
 - :mod:`rede.core.jsonio`: strict JSON out of numpy-laden results, written atomically;
 - :mod:`rede.core.ycb`: the YCB-Video object table and the YCB folder layout;
 - :mod:`rede.core.transforms`: rigid transforms, projection and back-projection;
-- :mod:`rede.core.logs`: the logging set-up and progress bars.
+- :mod:`rede.core.logs`: the logging set-up and progress bars;
+- :mod:`rede.core.memory`: the C allocator told to keep freed memory for reuse (training).
 
 It sits in ``rede/`` because the estimator, which users run on their own robot's frames,
 needs it and nothing else of the project: ``import rede.api`` loads neither PyBullet, nor
