@@ -21,7 +21,6 @@ says so.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import logging
 
 log = logging.getLogger(__name__)
@@ -35,12 +34,14 @@ MAX_MMAP_THRESHOLD = 32 << 20
 
 
 def _libc():
-    """The process's C library through ctypes, or None where it has no ``mallopt``."""
-    name = ctypes.util.find_library("c")
+    """The process's C library through ctypes, or None where it has no ``mallopt``.
+
+    ``CDLL(None)`` is the running process's own symbols, the C library's among them: the
+    allocator this process actually uses, found without ``find_library``'s subprocess."""
     try:
-        libc = ctypes.CDLL(name)
+        libc = ctypes.CDLL(None)
         mallopt = libc.mallopt
-    except (OSError, AttributeError, TypeError):
+    except (OSError, AttributeError):
         return None
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int
